@@ -25,7 +25,7 @@ from predcomp.baselines import PurePursuit, Stanley
 from predcomp.bicycle import BicycleParams, ModelMismatch, apply_mismatch
 from predcomp.errors import UsageError
 from predcomp.mpc import (HorizonReference, MpcConfig, MpcResult, PathTrackingMpc, VehicleState,
-                          lateral_prediction_error_m, prediction_error)
+                          _exact_step, lateral_prediction_error_m, prediction_error)
 from predcomp.tomlcheck import did_you_mean
 
 if TYPE_CHECKING:
@@ -150,13 +150,19 @@ def model_one_step(mpc: PathTrackingMpc, state: VehicleState, ref: HorizonRefere
             return VehicleState(nan, nan, nan, state.vx_mps, nan, nan, nan)
     # the MPC's own linearisation (`continuous_model` with its low-speed floor of the slip
     # terms), reused from its last step when asked at the same point
-    method = "zoh" if reference == "model" else cfg.discretisation
-    Ad, Bd, Ed = mpc.discrete_model(state, path_heading_error_rad=e_psi0, lateral_error_m=ref.lateral_error_m,
-                                    curvature0_1pm=kappa0, method=method)
     # full model state z = (X, Y, yaw deviations, e_y, e_psi, vy, r, δ), w = (1, κ0)
     z0 = np.array([0.0, 0.0, 0.0, ref.lateral_error_m, e_psi0, state.vy_mps, state.yaw_rate_radps,
                    state.steer_rad])
-    z1 = Ad @ z0 + Bd * steer_rad + Ed @ np.array([1.0, kappa0])
+    w = np.array([1.0, kappa0])
+    if reference == "model":  # the exact step, without forming the exponential (`mpc._exact_step`)
+        Ac, Bc, Ec = mpc.linearisation(state, path_heading_error_rad=e_psi0, lateral_error_m=ref.lateral_error_m,
+                                       curvature0_1pm=kappa0)
+        z1 = np.empty(z0.size)
+        _exact_step(Ac, Bc, Ec, z0, float(steer_rad), w, cfg.dt_s, z1)
+    else:
+        Ad, Bd, Ed = mpc.discrete_model(state, path_heading_error_rad=e_psi0, lateral_error_m=ref.lateral_error_m,
+                                        curvature0_1pm=kappa0, method=cfg.discretisation)
+        z1 = Ad @ z0 + Bd * steer_rad + Ed @ w
     return VehicleState(
         x_m=state.x_m + float(z1[0]), y_m=state.y_m + float(z1[1]), yaw_rad=state.yaw_rad + float(z1[2]),
         vx_mps=state.vx_mps, vy_mps=float(z1[5]), yaw_rate_radps=float(z1[6]),

@@ -508,6 +508,62 @@ def _zoh(Ac, Bc, Ec, dt_s, M):
     return Md[:n, :n], Md[:n, n].copy(), Md[:n, n + 1:]
 
 
+@numba.njit(cache=True)
+def _exact_step(Ac, Bc, Ec, z0, u, w, dt_s, out):
+    """Exact solution after ``dt_s`` of ``dz = Ac z + Bc u + Ec w`` (u, w held) from z0, in ``out``.
+
+    The action of the Van Loan exponential of `discretise` ``"zoh"`` on (z0, u, w)
+    without forming it (Al-Mohy & Higham 2011 idea, plain form): the step is cut into
+    2^s pieces h with ``|Ac h|_inf <= 0.5`` and each is the Taylor series
+    ``z + sum_k h^k / k! Ac^(k-1) (Ac z + f)``, f = Bc u + Ec w, summed until a term
+    no longer changes the sum (roundoff level, like the Padé of scipy's expm).
+    """
+    n = Ac.shape[0]
+    f = np.empty(n)
+    norm = 0.0
+    for a in range(n):
+        acc = Bc[a] * u
+        row = 0.0
+        for c in range(w.shape[0]):
+            acc += Ec[a, c] * w[c]
+        for c in range(n):
+            row += abs(Ac[a, c])
+        f[a] = acc
+        norm = max(norm, row)
+    pieces = 1
+    h = dt_s
+    while norm * h > 0.5:
+        h *= 0.5
+        pieces *= 2
+    z = z0.copy()
+    term = np.empty(n)
+    nxt = np.empty(n)
+    for _ in range(pieces):
+        for a in range(n):
+            acc = f[a]
+            for c in range(n):
+                acc += Ac[a, c] * z[c]
+            term[a] = h * acc
+            out[a] = z[a] + term[a]
+        for k in range(2, 60):
+            changed = False
+            for a in range(n):
+                acc = 0.0
+                for c in range(n):
+                    acc += Ac[a, c] * term[c]
+                nxt[a] = acc * h / k
+            for a in range(n):
+                term[a] = nxt[a]
+                new = out[a] + term[a]
+                if new != out[a]:
+                    changed = True
+                out[a] = new
+            if not changed:
+                break
+        for a in range(n):
+            z[a] = out[a]
+
+
 _KEY = struct.Struct("6d")  # exact (bitwise) key of a linearisation point, see PathTrackingMpc.discrete_model
 
 
@@ -923,6 +979,27 @@ class PathTrackingMpc:
         """
         if method not in ("euler", "zoh"):
             raise UsageError(f"discretisation must be 'euler' or 'zoh', got {method!r}")
+        self.linearisation(state, path_heading_error_rad=path_heading_error_rad,
+                           lateral_error_m=lateral_error_m, curvature0_1pm=curvature0_1pm)
+        disc = self._lin_disc.get(method)
+        if disc is None:
+            Ac, Bc, Ec = self._lin_cont
+            if method == "euler":
+                disc = _euler(Ac, Bc, Ec, self.config.dt_s)
+            else:
+                disc = _zoh(Ac, Bc, Ec, self.config.dt_s, self._vanloan)
+            self._lin_disc[method] = disc
+        return disc
+
+    def linearisation(
+        self, state: VehicleState, *, path_heading_error_rad: float, lateral_error_m: float,
+        curvature0_1pm: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This MPC's continuous linearised model (Ac, Bc, Ec) at a state (`continuous_model`
+        with its parameters, lag flag and slip-speed floor), cached like `discrete_model`.
+
+        Shared with the cache: do not modify.
+        """
         vx = state.vx_mps
         key = _KEY.pack(vx, state.yaw_rad, state.vy_mps, path_heading_error_rad, lateral_error_m,
                         curvature0_1pm)
@@ -933,15 +1010,7 @@ class PathTrackingMpc:
             )
             self._lin_key = key
             self._lin_disc = {}
-        disc = self._lin_disc.get(method)
-        if disc is None:
-            Ac, Bc, Ec = self._lin_cont
-            if method == "euler":
-                disc = _euler(Ac, Bc, Ec, self.config.dt_s)
-            else:
-                disc = _zoh(Ac, Bc, Ec, self.config.dt_s, self._vanloan)
-            self._lin_disc[method] = disc
-        return disc
+        return self._lin_cont
 
     @property
     def previous_input_rad(self) -> float | None:
