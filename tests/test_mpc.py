@@ -588,3 +588,25 @@ def test_zoh_envelope_tracks_the_half_dlc_no_worse_than_euler():
         rms[disc] = float(np.sqrt(np.mean(np.square(errs))))
     assert rms["euler"] > 0.005
     assert rms["zoh"] <= 1.1 * rms["euler"], rms
+
+
+@pytest.mark.parametrize("vx_mps", [0.5, 3.0, 20.8, 45.0])
+def test_exact_step_equals_the_formed_van_loan_exponential(vx_mps):
+    """`_exact_step` (exponential action, used by `model_one_step`) against scipy's expm of
+    `discretise` "zoh", from walking speed (|Ac T| >> 1: the step is split) to 160 km/h."""
+    from predcomp.mpc import _exact_step
+
+    rng = np.random.default_rng(7)
+    cfg = MpcConfig()
+    mpc = PathTrackingMpc(PARAMS, cfg)
+    for _ in range(10):
+        state = VehicleState(0.0, 0.0, rng.normal(), vx_mps, 0.3 * rng.normal(), 0.3 * rng.normal(),
+                             0.05 * rng.normal())
+        Ac, Bc, Ec = mpc.linearisation(state, path_heading_error_rad=0.1 * rng.normal(),
+                                       lateral_error_m=rng.normal(), curvature0_1pm=0.01 * rng.normal())
+        z0, u, w = rng.normal(size=Ac.shape[0]), 0.05 * rng.normal(), np.array([1.0, 0.01 * rng.normal()])
+        Ad, Bd, Ed = discretise(Ac, Bc, Ec, cfg.dt_s, "zoh")
+        want = Ad @ z0 + Bd * u + Ed @ w
+        got = np.empty_like(want)
+        _exact_step(Ac, Bc, Ec, z0, u, w, cfg.dt_s, got)
+        assert np.max(np.abs(got - want)) <= 1e-12 * max(1.0, np.max(np.abs(want)))
