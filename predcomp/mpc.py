@@ -869,6 +869,14 @@ class PathTrackingMpc:
             P_csc, q0, A_csc, self._l, self._u,
             QpSettings(max_iter=cfg.osqp_max_iter, eps_abs=cfg.osqp_eps, eps_rel=cfg.osqp_eps),
         )
+        # the same QP without the envelope rows (constant A, a quarter of the rows: a far
+        # cheaper KKT factorisation), for the steps on which no envelope row can matter
+        self._m_rows = m_rows
+        self._keep_rows = np.r_[np.arange(r0), np.arange(r0 + n_env_rows, m_rows)]
+        self._qp_small = QpSolver(
+            P_csc, q0, sp.csc_matrix(A[self._keep_rows]), self._l[self._keep_rows], self._u[self._keep_rows],
+            QpSettings(max_iter=cfg.osqp_max_iter, eps_abs=cfg.osqp_eps, eps_rel=cfg.osqp_eps),
+        ) if nco else None
         rows, cols = self._qp.P_pattern
         if not (np.array_equal(rows, self._P_rows) and np.array_equal(cols, self._P_cols)):
             raise RuntimeError("internal: P pattern order differs from the QP wrapper's")
@@ -1120,7 +1128,11 @@ class PathTrackingMpc:
                 _envelope_bounds(Gc, fc, self._zero_du, du_plan, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
                                  self._env_row, self._env_ri, self._env_ro, self._env_up, l, u)
             build_s = time.perf_counter() - t0
-            qp_res = self._qp.solve(q=q, l=l, u=u, Px=Px, Ax=Ax if Cc.shape[0] else None, x0=x0, y0=y0)
+            small = bool(Cc.shape[0]) and not self._enabled.any()
+            if small:  # no envelope row can matter from here: the same optimum without them
+                qp_res = self._solve_without_envelope(q, l, u, Px, x0, y0)
+            else:
+                qp_res = self._qp.solve(q=q, l=l, u=u, Px=Px, Ax=Ax if Cc.shape[0] else None, x0=x0, y0=y0)
             if Cc.shape[0] and qp_res.ok and _envelope_misses(
                     Gc, fc, qp_res.x[:nc], qp_res.x[nc + 1:], _ENVELOPE_MISS_TOL, self._step_mask, self._enabled):
                 # a loose row turned out to matter: enforce every checked row (the full problem)
@@ -1129,7 +1141,10 @@ class PathTrackingMpc:
                 _envelope_bounds(Gc, fc, self._zero_du, self._zero_du, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
                                  self._env_row, self._env_ri, self._env_ro, self._env_up, l, u)
                 first = qp_res
-                qp_res = self._qp.solve(l=l, u=u, x0=first.x, y0=first.y)
+                if small:  # the full QP has not seen this step's cost and model yet
+                    qp_res = self._qp.solve(q=q, l=l, u=u, Px=Px, Ax=Ax, x0=first.x, y0=first.y)
+                else:
+                    qp_res = self._qp.solve(l=l, u=u, x0=first.x, y0=first.y)
                 qp_res = dataclasses.replace(qp_res, solve_s=qp_res.solve_s + first.solve_s,
                                              iterations=qp_res.iterations + first.iterations)
             if Cc.shape[0] and not qp_res.ok and qp_res.status != "invalid_data":
@@ -1139,9 +1154,7 @@ class PathTrackingMpc:
                 # solve the previous step's cost and report a stale "solved".
                 failed = qp_res
                 self._enabled[:] = 0
-                _envelope_bounds(Gc, fc, self._zero_du, self._zero_du, math.inf, self._step_mask, self._enabled,
-                                 self._env_row, self._env_ri, self._env_ro, self._env_up, l, u)
-                qp_res = self._qp.solve(l=l, u=u, x0=x0, y0=y0)
+                qp_res = self._solve_without_envelope(q, l, u, Px, x0, y0)
                 qp_res = dataclasses.replace(qp_res, solve_s=qp_res.solve_s + failed.solve_s,
                                              iterations=qp_res.iterations + failed.iterations)
                 envelope_dropped = qp_res.ok
@@ -1195,6 +1208,18 @@ class PathTrackingMpc:
             qp_status=qp_res.status if qp_res is not None else "not_run", du_sequence_rad=du_seq,
             envelope_dropped=envelope_dropped,
         )
+
+    def _solve_without_envelope(self, q, l, u, Px, x0, y0) -> QpResult:
+        """This step's QP without the envelope rows (all data passed: never a stale solve);
+        the dual is returned at full size, zero on the envelope rows (their bounds are
+        infinite when none is enforced)."""
+        keep = self._keep_rows
+        res = self._qp_small.solve(q=q, l=l[keep], u=u[keep], Px=Px, x0=x0, y0=None if y0 is None else y0[keep])
+        if res.y.size != keep.size:  # OSQP was not called (refused data): no dual
+            return res
+        y = np.zeros(self._m_rows)
+        y[keep] = res.y
+        return dataclasses.replace(res, y=y)
 
     def _disturbance_vector(self, d: PredictionDisturbance | None, h0: float) -> np.ndarray:
         if d is None:

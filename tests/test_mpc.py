@@ -610,3 +610,46 @@ def test_exact_step_equals_the_formed_van_loan_exponential(vx_mps):
         got = np.empty_like(want)
         _exact_step(Ac, Bc, Ec, z0, u, w, cfg.dt_s, got)
         assert np.max(np.abs(got - want)) <= 1e-12 * max(1.0, np.max(np.abs(want)))
+
+
+def _dlc_trace(monkeypatch_full: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray, int]:
+    """(lateral error, steering) of the mismatched MPC on the half DLC at 60 km/h, and how
+    many solves went to the QP without the envelope rows."""
+    from predcomp import vehicles
+    from predcomp.bicycle import ModelMismatch
+    from predcomp.controllers import make_controller
+    from predcomp.cosim import EgoDriver
+
+    veh = vehicles.preset("d_class_sedan")
+    cfg = MpcConfig()
+    stack = make_controller("mpc", vehicles.bicycle_params(veh), ModelMismatch(0.25, 1.3), cfg)
+    mpc = stack.mpc
+    small_calls = {"n": 0}
+    if monkeypatch_full:  # the pre-split behaviour: one QP, the envelope rows left loose
+        monkeypatch.setattr(mpc, "_solve_without_envelope", lambda q, l, u, Px, x0, y0: mpc._qp.solve(
+            q=q, l=l, u=u, Px=Px, Ax=mpc._Ax_buf, x0=x0, y0=y0))
+    else:
+        orig = mpc._qp_small.solve
+
+        def counted(**kw):
+            small_calls["n"] += 1
+            return orig(**kw)
+        monkeypatch.setattr(mpc._qp_small, "solve", counted)
+    s = np.linspace(0.0, 400.0, 801)
+    path = ReferencePath.from_curve(s, s, np.zeros_like(s), np.zeros_like(s), np.zeros_like(s))
+    course = build_course(path, "double_lane_change", 30.0, amplitude_scale=0.5, mu=1.0)
+    driver = EgoDriver(course, veh, stack, 1.0, cfg.dt_s, 60 / 3.6, 0.0, cfg.horizon_steps)
+    rows = [driver.step()[0] for _ in range(160)]
+    return (np.array([r["lat_err_m"] for r in rows]), np.array([r["steer_cmd_rad"] for r in rows]),
+            small_calls["n"])
+
+
+def test_qp_without_envelope_rows_gives_the_full_qps_closed_loop(monkeypatch):
+    """Steps on which no envelope row is enforced solve the QP without those rows (cheaper
+    factorisation); the closed loop must match the single full QP to solver tolerance."""
+    lat_full, steer_full, _ = _dlc_trace(True, monkeypatch)
+    lat, steer, small = _dlc_trace(False, monkeypatch)
+    assert small >= 100  # the cheap QP carried most of the 160 steps
+    assert np.max(np.abs(lat - lat_full)) < 5e-4  # measured 4e-5 (OSQP eps 1e-4)
+    assert np.max(np.abs(steer - steer_full)) < 5e-4
+    assert np.abs(lat).max() > 0.01  # the manoeuvre happened
