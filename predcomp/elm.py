@@ -119,6 +119,33 @@ def ridge_path(h: np.ndarray, targets: np.ndarray, c_values) -> list[np.ndarray]
     return [vt.T @ ((s / (s * s + 1.0 / c))[:, None] * ut_l) for c in cs]
 
 
+#: Largest condition bound ``1 + C trace(HᵀH)`` solved by Cholesky (relative error ~ bound x 1e-16).
+CHOLESKY_MAX_CONDITION = 1e10
+
+
+def ridge_solve(h: np.ndarray, targets: np.ndarray, c: float) -> np.ndarray:
+    """``beta = (I/C + HᵀH)⁻¹ HᵀL`` (eq. 10) for one C: Cholesky of the regularised Gram
+    matrix when its condition bound ``1 + C trace(HᵀH)`` is at most
+    `CHOLESKY_MAX_CONDITION`, else `ridge_path` (SVD). Same arguments as `ridge_path`."""
+    import scipy.linalg
+
+    h = _check_matrix("H", h)
+    targets = _check_matrix("targets", targets)
+    if h.shape[0] != targets.shape[0]:
+        raise UsageError(f"H has {h.shape[0]} rows, targets {targets.shape[0]}")
+    if not (c > 0 and np.isfinite(c)):
+        raise UsageError(f"C must be finite and > 0, got {c}")
+    gram = h.T @ h
+    if 1.0 + c * float(np.trace(gram)) <= CHOLESKY_MAX_CONDITION:
+        gram[np.diag_indices_from(gram)] += 1.0 / c
+        try:
+            factor = scipy.linalg.cho_factor(gram, lower=True, check_finite=False)
+            return scipy.linalg.cho_solve(factor, h.T @ targets, check_finite=False)
+        except np.linalg.LinAlgError:  # not numerically positive definite after all
+            logger.debug("ridge_solve: Cholesky failed, using the SVD")
+    return ridge_path(h, targets, [c])[0]
+
+
 @dataclass(frozen=True)
 class ElmRegressor:
     """A fitted single-hidden-layer ELM on standardised inputs and targets.
@@ -178,5 +205,5 @@ def fit_elm(z: np.ndarray, targets: np.ndarray, n_hidden: int, c: float, rng: np
     targets = _check_matrix("targets", targets)
     weights, biases = random_hidden_layer(z.shape[1], n_hidden, rng)
     h = hidden_output(z, weights, biases, activation)
-    (beta,) = ridge_path(h, targets, [c])
+    beta = ridge_solve(h, targets, c)
     return ElmRegressor(weights, biases, beta, activation, float(c))

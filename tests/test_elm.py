@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from predcomp.elm import Standardiser, fit_elm, hidden_output, random_hidden_layer, ridge_path
+from predcomp.elm import Standardiser, fit_elm, hidden_output, random_hidden_layer, ridge_path, ridge_solve
 from predcomp.errors import UsageError
 from predcomp.estimators import (BpSettings, fit_bp, fit_linear, load_estimators, load_model,
                                  make_model, save_model)
@@ -53,6 +53,19 @@ def test_ridge_path_is_eq_10_and_c_regularises():
         assert np.allclose(beta, direct, rtol=1e-6, atol=1e-9)
     small, large = ridge_path(h, l, (1e-3, 1e3))
     assert np.linalg.norm(small) < np.linalg.norm(large)
+
+
+def test_ridge_solve_equals_the_svd_path_both_ways():
+    """The one-C solve (Cholesky of eq. 10, or the SVD past the condition bound) against
+    the SVD path, from a well-conditioned C to one that takes the SVD branch."""
+    rng = np.random.default_rng(8)
+    h = hidden_output(rng.normal(size=(400, 5)), *random_hidden_layer(5, 30, rng))
+    l = rng.normal(size=(400, 3))
+    for c in (0.1, 10.0, 1e4, 1e9):  # 1e9: 1 + C trace(H'H) > 1e10, the SVD branch
+        (want,) = ridge_path(h, l, (c,))
+        assert np.allclose(ridge_solve(h, l, c), want, rtol=1e-6, atol=1e-8 * np.abs(want).max())
+    with pytest.raises(UsageError, match="C must be"):
+        ridge_solve(h, l, 0.0)
 
 
 def test_duplicate_rows_and_collinear_nodes_do_not_break_the_solve():
