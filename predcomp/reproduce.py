@@ -32,6 +32,9 @@ from predcomp.compensator import DEFAULT_INJECTION_GAIN, DEFAULT_LIMIT_RAD
 from predcomp.errors import UsageError
 from predcomp.features import FEATURE_SETS, PREVIOUS_COLUMNS, RUN_COLUMNS, TARGETS, trace_features
 from predcomp.reference import DoubleLaneChange
+from predcomp.regime import (REGIME_GRID, SPEED_PERTURBATIONS_MPS, peak_lat_accel_g, regime_map,
+                             regime_markdown, sensitivity, sensitivity_markdown)
+from predcomp.regime import summary as regime_summary
 from predcomp.results import write_atomic, write_run
 from predcomp.scenario import Scenario, load_scenario, load_scenarios
 from predcomp.training import (TrainSettings, compare, dataset, evaluate, fit_final, fit_kind,
@@ -119,6 +122,7 @@ def maneuver_metrics(trace: pd.DataFrame, scenario: Scenario, status: str) -> di
         "max_abs_lat_err_m": float(np.max(np.abs(ei))) if ei.size else math.nan,
         "lat_err_x80_m": x80,
         "peak_steer_rad": float(np.max(np.abs(steer))) if steer.size else math.nan,
+        "peak_lat_accel_g": peak_lat_accel_g(trace["lat_accel_mps2"].to_numpy(dtype=float)[inside]),
         "tail_max_abs_lat_err_m": tail,
         "stable": bool(status == "completed" and tail <= UNSTABLE_TAIL_M),
         "status": status,
@@ -153,6 +157,10 @@ class ReproduceSettings:
     compensator
         `CompensatorSpec` fields set on every closed-loop and sweep run (`SELECTED`);
         None keeps each scenario's own ``[compensator]``.
+    regime_grid
+        (DLC amplitude, km/h) points of the regime map (`predcomp.regime`); () for none.
+    speed_perturbations_mps
+        Speed changes of the test runs' sensitivity re-runs (`predcomp.regime`); () for none.
     """
 
     training: tuple[Path, ...] = (TRAINING_DIR,)
@@ -163,6 +171,8 @@ class ReproduceSettings:
     train: TrainSettings = dataclasses.field(default_factory=TrainSettings)
     figures: bool = True
     compensator: dict | None = dataclasses.field(default_factory=lambda: dict(SELECTED))
+    regime_grid: tuple[tuple[float, float], ...] = REGIME_GRID
+    speed_perturbations_mps: tuple[float, ...] = SPEED_PERTURBATIONS_MPS
 
 
 def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress=None) -> dict:
@@ -335,12 +345,22 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
             result[f"{prefix}rms_reduction_oracle_model_pct"] = _pct(v.loc["mpc+oracle-model", "rms_lat_err_m"],
                                                                      base["rms_lat_err_m"])
         result[f"{prefix}all_stable"] = bool(v["stable"].all())
+    # beside the two test runs: where the compensation helps, and how far one run can be trusted
+    base = tests.get("half_", next(iter(tests.values()), None))
+    regime = (regime_map(base, list(tests.values()), models, s.regime_grid, progress=say)
+              if base is not None and s.regime_grid else pd.DataFrame())
+    sens = (sensitivity(tests, models, s.speed_perturbations_mps, progress=say)
+            if s.speed_perturbations_mps else pd.DataFrame())
+    result.update(regime_summary(sens))
     result["targets"] = _targets(result)
     result["wall_s"] = time.perf_counter() - t_start
 
     write_atomic(out / "runs.csv", runs.to_csv(index=False, float_format="%.6g"))
     write_atomic(out / "estimator_comparison.csv",
                  comparison.table().to_csv(index=False, float_format="%.6g"))
+    for name, table in (("regime.csv", regime), ("sensitivity.csv", sens)):
+        if not table.empty:
+            write_atomic(out / name, table.to_csv(index=False, float_format="%.6g"))
     if sweep_rows:
         write_atomic(out / "kp_sweep.csv", pd.DataFrame(sweep_rows).to_csv(index=False, float_format="%.6g"))
     write_json(out / "paper_comparison.json", result)
@@ -351,7 +371,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
         say("figures")
         figure_files = draw_all(out, [(prefix, sc.name) for prefix, sc in tests.items()])
     write_atomic(out / "paper_comparison.md", markdown(result, comparison.rows, runs, sweep_rows,
-                                                     estimation_rows, figure_files))
+                                                     estimation_rows, figure_files, regime, sens))
     return result
 
 
@@ -403,8 +423,10 @@ def _f(v, fmt: str = ".3f") -> str:
 
 
 def markdown(r: dict, comparison_rows: list[dict], runs: pd.DataFrame, sweep_rows: list[dict],
-             estimation_rows: list[dict], figures: list[str]) -> str:
-    """The human report: paper vs ours, estimator table, closed-loop table, sweep, figures."""
+             estimation_rows: list[dict], figures: list[str], regime: pd.DataFrame | None = None,
+             sens: pd.DataFrame | None = None) -> str:
+    """The human report: paper vs ours, estimator table, closed-loop table, sensitivity,
+    regime map, sweep, figures."""
     lines = ["# Paper reproduction: Jiang et al., learned predictive-error compensation", "",
              "Measured by `predcomp reproduce`. Training data: the mismatched MPC alone on "
              f"the shipped training scenarios ({r['n_train_runs']} runs, {r['n_train_samples']} samples; "
@@ -486,6 +508,10 @@ def markdown(r: dict, comparison_rows: list[dict], runs: pd.DataFrame, sweep_row
                      f"{'yes' if row['stable'] else 'no'} | {row['rms_lat_err_m']:.4f} | "
                      f"{row['max_abs_lat_err_m']:.4f} | {_f(row['lat_err_x80_m'], '+.4f')} | "
                      f"{row['peak_steer_rad']:.4f} | {row['gated_steps']} |")
+    if sens is not None:
+        lines += sensitivity_markdown(sens)
+    if regime is not None:
+        lines += regime_markdown(regime)
     if sweep_rows:
         lines += ["", "## Feedforward gain sweep (training scenario, not a test run)", "",
                   "Kp = multiple × the model-derived gain −2/(T²·G_ay); limit as configured.", "",

@@ -51,7 +51,8 @@ def test_small_reproduce_writes_the_comparison(folders):
         training=(train,), tests=tuple(tests.items()),
         controllers=("mpc", "mpc+elm", "mpc+elm-model", "mpc+oracle"), generalisation=None,
         sweep_scenario="t_075_70",
-        train=TrainSettings(hidden_grid=(25, 55), folds=2, bp=BpSettings(max_epochs=15, patience_epochs=5)))
+        train=TrainSettings(hidden_grid=(25, 55), folds=2, bp=BpSettings(max_epochs=15, patience_epochs=5)),
+        regime_grid=((0.25, 50.0),), speed_perturbations_mps=(0.01,))
     result = reproduce(out, settings)
     data = json.loads((out / "paper_comparison.json").read_text())
     required = ["elm_test_rmse_m", "bp_test_rmse_m", "linear_test_rmse_m", "elm_test_r2",
@@ -71,6 +72,14 @@ def test_small_reproduce_writes_the_comparison(folders):
     runs = pd.read_csv(out / "runs.csv")
     assert len(runs) == 2 * 4 and set(runs["controller"]) == {"mpc", "mpc+elm", "mpc+elm-model", "mpc+oracle"}
     assert result["targets"].keys() >= {"elm_train_100x_faster_than_bp"}
+    # the regime map (one point, every regime controller) and the sensitivity re-runs
+    regime = pd.read_csv(out / "regime.csv")
+    assert len(regime) == 6 and set(regime["speed_kmh"]) == {50.0} and regime["peak_lat_accel_g"].gt(0).all()
+    sens = pd.read_csv(out / "sensitivity.csv")
+    assert len(sens) == 2 * 3 and set(sens["speed_change_mps"]) == {0.01}
+    lo, hi = data["half_rms_reduction_pct_range"]
+    assert lo == hi  # one perturbation: a range of one value
+    assert "## Where compensation helps" in md and "## How far one run can be trusted" in md
     # the test runs never reach training
     train_runs = set(pd.read_csv(out / "train_data.csv", usecols=["run"])["run"])
     assert train_runs == {"t_half_60", "t_straight", "t_075_70"}
@@ -111,3 +120,14 @@ def test_run_without_or_with_a_wrong_model_exits_2(folders, tmp_path, capsys):
                   f'[estimator]\nmodel_file = "{inv}"\nfeatures = "paper"\n')
     assert main(["run", str(sc), "--controller", "mpc+elm", "--out", str(tmp_path / "c")]) == 2
     assert "trained on feature set 'invariant'" in capsys.readouterr().err
+
+
+def test_regime_map_refuses_a_test_run_point(folders):
+    from predcomp.errors import UsageError
+    from predcomp.regime import regime_map
+    from predcomp.scenario import load_scenario
+
+    _, _, tests = folders
+    half = load_scenario(tests["half_"])
+    with pytest.raises(UsageError, match="is a test run"):
+        regime_map(half, [half], {}, grid=((0.5, 75.0),), controllers=("mpc",))

@@ -1,0 +1,175 @@
+"""Where the compensation helps: an operating-point map, and how much one run can be trusted.
+
+Two checks beside the paper's two 75 km/h test runs (`predcomp.reproduce`):
+
+* the *regime map* runs the test manoeuvre (the DLC of the half-amplitude test
+  scenario, same road, vehicle and model mismatch) on a grid of amplitudes and
+  speeds that are neither test nor training runs, with the MPC alone, the MPC with
+  the plant's own parameters (the headroom: what a perfect model would give) and
+  the compensated stacks, including the oracle (the true error: the ceiling of the
+  compensation structure itself). Its peak lateral acceleration shows how near the
+  friction limit each point is;
+* the *sensitivity* check re-runs each test scenario with its speed changed by a
+  few centimetres per second (≤ 0.1 %, physically the same manoeuvre) and reports
+  the spread of the RMS reduction: near the limit the closed loop is so sensitive
+  that a single run's reduction can move by tens of percent.
+
+Nothing here chooses a setting; both only measure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pandas as pd
+
+from predcomp.errors import UsageError
+from predcomp.scenario import Scenario
+from predcomp.vehicles import GRAVITY_MPS2
+
+KMH = 1.0 / 3.6  # m/s per km/h
+#: (DLC amplitude scale, speed km/h) of the regime map: none is a test run (75 km/h) or a
+#: training scenario (full DLC 60 / 67, half 60 / 90, 0.75 at 70 km/h).
+REGIME_GRID: tuple[tuple[float, float], ...] = tuple(
+    (a, v) for a in (0.25, 0.5, 1.0) for v in (50.0, 65.0, 80.0))
+REGIME_CONTROLLERS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-model", "mpc+oracle", "mpc+oracle-model")
+#: Speed changes of the sensitivity re-runs, m/s (±0.07 km/h at most).
+SPEED_PERTURBATIONS_MPS: tuple[float, ...] = (-0.02, -0.01, 0.01, 0.02)
+SENSITIVITY_CONTROLLERS = ("mpc", "mpc+elm", "mpc+elm-model")
+
+
+def dlc_variant(base: Scenario, amplitude_scale: float, speed_mps: float, name: str) -> Scenario:
+    """``base`` with its DLC amplitude and ego speed replaced (everything else kept)."""
+    if base.reference.maneuver != "double_lane_change":
+        raise UsageError(f"the regime map needs a double-lane-change scenario, {base.name} has "
+                         f"'{base.reference.maneuver}'")
+    return dataclasses.replace(
+        base, name=name, reference=dataclasses.replace(base.reference, amplitude_scale=amplitude_scale),
+        ego=dataclasses.replace(base.ego, speed_mps=speed_mps))
+
+
+def _run(sc: Scenario, controller: str, estimators: dict) -> dict:
+    from predcomp.cosim import run_scenario
+    from predcomp.reproduce import maneuver_metrics
+
+    r = run_scenario(sc, controller, estimators=estimators)
+    return maneuver_metrics(r.trace, sc, r.outcome.status)
+
+
+def regime_map(base: Scenario, tests: list[Scenario], estimators: dict,
+               grid: tuple[tuple[float, float], ...] = REGIME_GRID,
+               controllers: tuple[str, ...] = REGIME_CONTROLLERS, progress=None) -> pd.DataFrame:
+    """Every controller on every (amplitude, km/h) point of ``grid``: one row each.
+
+    Raises
+    ------
+    UsageError
+        If a grid point is one of the test runs (same amplitude and speed).
+    """
+    say = progress or (lambda line: None)
+    taken = {(t.reference.amplitude_scale, round(t.ego.speed_mps, 3)) for t in tests}
+    rows = []
+    for amplitude, kmh in grid:
+        if (amplitude, round(kmh * KMH, 3)) in taken:
+            raise UsageError(f"regime point amplitude {amplitude} at {kmh:g} km/h is a test run")
+        sc = dlc_variant(base, amplitude, kmh * KMH, f"regime_{amplitude:g}_{kmh:g}kmh")
+        say(f"regime map: DLC x{amplitude:g} at {kmh:g} km/h")
+        for ctrl in controllers:
+            rows.append({"amplitude_scale": amplitude, "speed_kmh": kmh, "controller": ctrl,
+                         **_run(sc, ctrl, estimators)})
+    return pd.DataFrame(rows)
+
+
+def sensitivity(tests: dict[str, Scenario], estimators: dict,
+                perturbations_mps: tuple[float, ...] = SPEED_PERTURBATIONS_MPS,
+                controllers: tuple[str, ...] = SENSITIVITY_CONTROLLERS, progress=None) -> pd.DataFrame:
+    """Each test scenario re-run at its speed + each perturbation with each controller."""
+    say = progress or (lambda line: None)
+    rows = []
+    for prefix, base in tests.items():
+        for dv in perturbations_mps:
+            sc = dlc_variant(base, base.reference.amplitude_scale, base.ego.speed_mps + dv,
+                             f"{base.name}_dv{dv:+g}")
+            say(f"sensitivity: {base.name} at {dv:+g} m/s")
+            for ctrl in controllers:
+                rows.append({"variant": prefix or "paper_", "speed_change_mps": dv, "controller": ctrl,
+                             **_run(sc, ctrl, estimators)})
+    return pd.DataFrame(rows)
+
+
+def reductions(rows: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
+    """RMS reduction (%) of every controller against ``mpc`` in the same group ``keys``."""
+    base = rows[rows["controller"] == "mpc"].set_index(keys)["rms_lat_err_m"]
+    out = rows[rows["controller"] != "mpc"].copy()
+    ref = out.set_index(keys).index.map(base)
+    out["rms_reduction_pct"] = 100.0 * (ref.to_numpy() - out["rms_lat_err_m"].to_numpy()) / ref.to_numpy()
+    return out
+
+
+def summary(sens: pd.DataFrame) -> dict:
+    """``{prefix}rms_reduction{_model}_pct_range``: [min, max] over the perturbed re-runs."""
+    out = {}
+    if sens.empty:
+        return out
+    red = reductions(sens, ["variant", "speed_change_mps"])
+    for (variant, ctrl), part in red.groupby(["variant", "controller"]):
+        prefix = "" if variant == "paper_" else variant
+        suffix = {"mpc+elm": "", "mpc+elm-model": "_model"}.get(ctrl)
+        if suffix is not None:
+            vals = part["rms_reduction_pct"]
+            out[f"{prefix}rms_reduction{suffix}_pct_range"] = [float(vals.min()), float(vals.max())]
+    return out
+
+
+def _pct(v: float) -> str:
+    return f"{v:+.0f} %" if math.isfinite(v) else "–"
+
+
+def regime_markdown(rows: pd.DataFrame) -> list[str]:
+    """The map as a table: one line per point, RMS reduction per controller (+ = better)."""
+    if rows.empty:
+        return []
+    red = reductions(rows, ["amplitude_scale", "speed_kmh"]).set_index(
+        ["amplitude_scale", "speed_kmh", "controller"])
+    base = rows[rows["controller"] == "mpc"].set_index(["amplitude_scale", "speed_kmh"])
+    others = [c for c in dict.fromkeys(rows["controller"]) if c != "mpc"]
+    lines = ["", "## Where compensation helps (regime map, no test or training run)", "",
+             "The test manoeuvre at other amplitudes and speeds; RMS lateral-error reduction against "
+             "the MPC alone (+ = better); `mpc-ideal` (the plant's own parameters) is the headroom, "
+             "the oracle the ceiling of the compensation structure. Peak \\|a_y\\| is the MPC's.", "",
+             "| DLC amplitude | km/h | peak \\|a_y\\| (g) | MPC RMS (m) | " + " | ".join(others) + " |",
+             "|---|---|---|---|" + "---|" * len(others)]
+    for (amp, kmh), b in base.iterrows():
+        cells = []
+        for c in others:
+            key = (amp, kmh, c)
+            if key in red.index:
+                row = red.loc[key]
+                cells.append(_pct(row["rms_reduction_pct"]) + ("" if row["stable"] else " (unstable)"))
+            else:
+                cells.append("–")
+        lines.append(f"| {amp:g} | {kmh:g} | {b['peak_lat_accel_g']:.2f} | {b['rms_lat_err_m']:.4f} | "
+                     + " | ".join(cells) + " |")
+    return lines
+
+
+def sensitivity_markdown(sens: pd.DataFrame) -> list[str]:
+    """Spread of the test runs' RMS reduction under ≤ 0.1 % speed changes."""
+    if sens.empty:
+        return []
+    red = reductions(sens, ["variant", "speed_change_mps"])
+    lines = ["", "## How far one run can be trusted (test runs at ±0.01–0.02 m/s)", "",
+             "The same test manoeuvres with the speed changed by a few cm/s: the spread of the RMS "
+             "reduction is the run-to-run uncertainty of the closed-loop figures above.", "",
+             "| variant | controller | RMS reduction: min | median | max |", "|---|---|---|---|---|"]
+    for (variant, ctrl), part in red.groupby(["variant", "controller"], sort=False):
+        v = part["rms_reduction_pct"]
+        lines.append(f"| {variant.rstrip('_')} | {ctrl} | {_pct(v.min())} | {_pct(v.median())} | {_pct(v.max())} |")
+    return lines
+
+
+def peak_lat_accel_g(lat_accel_mps2) -> float:
+    """Largest |a_y| in units of g (NaN-safe)."""
+    s = pd.Series(lat_accel_mps2, dtype=float).abs()
+    return float(s.max() / GRAVITY_MPS2) if s.notna().any() else math.nan
