@@ -47,7 +47,8 @@ TARGETS: dict[str, str] = {
     "controller_step_p50_ms": "", "controller_step_p99_ms": "", "solver_share": "",
     "cvxpy_rebuild_ratio": ">= 50", "plant_substep_us": "", "plant_sim_second_ms": "",
     "realtime_factor_free_flow": ">= 100", "realtime_factor_dense": "",
-    "overhead_vs_bare_sumo_dense": "<= 1.3", "elm_train_ms": "", "bp_train_ms": "",
+    "overhead_vs_bare_sumo_dense": "<= 1.3", "extra_step_ms_dense": "", "elm_train_ms": "",
+    "bp_train_ms": "",
     "elm_vs_bp_train_ratio": ">= 100", "elm_predict_us": "", "batch_speedup_2_workers": ">= 1.8",
 }
 
@@ -345,8 +346,11 @@ def dense_vs_bare(name: str = DENSE, repeats: int = 3, controller: str = "mpc") 
         ours.append(sc.duration_s / m["loop_realtime_factor"])
         bare.append(bare_sumo_loop_s(sc, sc.seed))
     sim_s = sc.duration_s
+    # the ratio depends on how busy SUMO is; our own cost per step does not (much)
+    extra_ms = 1e3 * (min(ours) - min(bare)) / sc.steps
     return {"scenario": name, "status": status, "sim_s": sim_s, "loop_s": min(ours), "bare_sumo_s": min(bare),
-            "realtime_factor": sim_s / min(ours), "overhead_vs_bare_sumo": min(ours) / min(bare)}
+            "realtime_factor": sim_s / min(ours), "overhead_vs_bare_sumo": min(ours) / min(bare),
+            "bare_sumo_step_ms": 1e3 * min(bare) / sc.steps, "extra_step_ms": extra_ms}
 
 
 # ------------------------------------------------------------------------------ estimators
@@ -546,6 +550,7 @@ def run_bench(settings: BenchSettings | None = None,
         dv = dense_vs_bare(repeats=s.cosim_repeats)
         out["realtime_factor_dense"] = dv["realtime_factor"]
         out["overhead_vs_bare_sumo_dense"] = dv["overhead_vs_bare_sumo"]
+        out["extra_step_ms_dense"] = dv["extra_step_ms"]
         details["dense"] = dv
 
         say("ELM and BP training, ELM prediction")
