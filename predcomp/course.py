@@ -65,7 +65,7 @@ class Course:
 
     def lane_width_at(self, base_s_m: float) -> float:
         """Width of the lane-centre path's lane at a lane-centre arc length, m."""
-        i = int(np.clip(np.searchsorted(self.lane_path.s_m, base_s_m), 0, len(self.lane_path.s_m) - 1))
+        i = min(int(np.searchsorted(self.lane_path.s_m, base_s_m)), len(self.lane_path.s_m) - 1)
         return float(self.lane_path.lane_width_m[i])
 
     def base_s(self, path_s_m: float) -> float:

@@ -40,6 +40,8 @@ INVALID_INT_VALUE = -1073741824
 
 _BACKENDS = ("libsumo", "traci")
 _COLLISION_ACTIONS = ("none", "warn", "teleport", "remove")
+#: SUMO steps between two reads of its message log (forwarded to logging; also on failure / close).
+LOG_FORWARD_STEPS = 20
 
 # TraCI variable ids (traci/constants.py, SUMO 1.28); copied so the dataclasses and the
 # pure helpers below need no SUMO import.
@@ -652,6 +654,7 @@ class SumoBridge:
         self._process: subprocess.Popen[bytes] | None = None
         self._tmpdir: Path | None = None
         self._log_fh: io.TextIOWrapper | None = None
+        self._steps_since_log = 0
         self._errors: tuple[type[BaseException], ...] = ()
         self._ego: _EgoState | None = None
         self._time_s = 0.0
@@ -1244,7 +1247,9 @@ class SumoBridge:
             sim = self._api.simulation.getSubscriptionResults()
         except self._errors as exc:
             raise self._failure("advance the simulation", exc) from exc
-        self._forward_sumo_messages()
+        self._steps_since_log += 1
+        if self._steps_since_log >= LOG_FORWARD_STEPS:  # a read is a syscall: not every step
+            self._forward_sumo_messages()
         self._obs_cache = None
         time_s = sim.get(_VAR_TIME)
         if not _finite(time_s):
@@ -1851,7 +1856,9 @@ class SumoBridge:
         return SumoError(f"SUMO ({self._backend}) failed to {what}: {_describe(exc)}")
 
     def _forward_sumo_messages(self) -> None:
-        """Forward new lines of SUMO's message log (warnings, errors) to logging."""
+        """Forward new lines of SUMO's message log (warnings, errors) to logging (every
+        `LOG_FORWARD_STEPS` steps, on a failure and on close)."""
+        self._steps_since_log = 0
         if self._log_fh is None:
             return
         try:
