@@ -505,7 +505,15 @@ def run_bench(settings: BenchSettings | None = None,
         ``cvxpy_rebuild_ratio_reason``), ``targets``, ``details`` per part, ``settings``,
         ``machine`` and ``wall_s``.
     """
+    import osqp  # noqa: F401  (load every BLAS / OpenMP library before pinning them:
+    import scipy.linalg  # noqa: F401  threadpoolctl limits only what is loaded)
     from threadpoolctl import threadpool_info, threadpool_limits
+
+    from predcomp import cosim  # noqa: F401
+    try:
+        import cvxpy  # noqa: F401
+    except ImportError:
+        pass
 
     s = settings or BenchSettings()
     say = progress or (lambda _msg: None)

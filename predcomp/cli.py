@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -468,7 +469,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Thread-count variables of the BLAS / OpenMP libraries numpy, scipy, OSQP and numba load.
+BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    # One BLAS thread per process, set before any library loads (worker processes inherit
+    # it): the controller's matrices are tiny, and extra threads would only compete with
+    # the batch workers for the cores. A value the user set is kept.
+    for var in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(var, "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -81,3 +81,11 @@ def test_bad_out_folder_is_a_usage_error(tmp_path, capsys):
 
     assert main(["bench", "--quick", "--out", str(tmp_path / "nope" / "b.json")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_every_blas_library_is_pinned_to_one_thread(bench):
+    """Every BLAS / OpenMP pool loaded while measuring runs one thread (the CLI sets the
+    thread variables before anything loads; run_bench pins what was loaded)."""
+    result, _ = bench
+    pools = result["machine"]["blas_while_measuring"]
+    assert pools and all(p["num_threads"] == 1 for p in pools), pools
