@@ -530,6 +530,9 @@ def _exact_step(Ac, Bc, Ec, z0, u, w, dt_s, out):
             row += abs(Ac[a, c])
         f[a] = acc
         norm = max(norm, row)
+    if not math.isfinite(norm) or norm * dt_s > 2.0 ** 19:  # not a vehicle model: no answer
+        out[:] = np.nan
+        return
     pieces = 1
     h = dt_s
     while norm * h > 0.5:

@@ -610,6 +610,10 @@ def test_exact_step_equals_the_formed_van_loan_exponential(vx_mps):
         got = np.empty_like(want)
         _exact_step(Ac, Bc, Ec, z0, u, w, cfg.dt_s, got)
         assert np.max(np.abs(got - want)) <= 1e-12 * max(1.0, np.max(np.abs(want)))
+    Ac = Ac.copy()
+    Ac[0, 0] = np.inf  # no finite norm: NaN, not a hang or garbage
+    _exact_step(Ac, Bc, Ec, z0, u, w, cfg.dt_s, got)
+    assert np.isnan(got).all()
 
 
 def _dlc_trace(monkeypatch_full: bool, monkeypatch) -> tuple[np.ndarray, np.ndarray, int]:
