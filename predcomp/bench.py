@@ -81,6 +81,9 @@ class BenchSettings:
         Runs of the batch timed with one and with two workers, and their length, s
         (long enough that the workers' start-up, about 1 s of imports and JIT cache
         loads each, is a small part of the batch).
+    batch_repeats
+        Interleaved timings of each worker count (best kept: on a shared 2-core
+        machine one timing of the 2-worker batch varied by ±10 %).
     """
 
     mpc_repeats: int = 3
@@ -95,13 +98,14 @@ class BenchSettings:
     bp_max_epochs: int = 1500
     batch_runs: int = 24
     batch_duration_s: float = 40.0
+    batch_repeats: int = 2
 
     @classmethod
     def quick(cls) -> BenchSettings:
         """A few seconds of everything (CI: every key is produced, the figures are rough)."""
         return cls(mpc_repeats=1, cvxpy_steps=3, plant_sim_s=1.0, plant_repeats=2, cosim_repeats=1,
                    free_flow=("paper_dlc_half_75kmh",), elm_samples=400, bp_max_epochs=30,
-                   batch_runs=4, batch_duration_s=2.0)
+                   batch_runs=4, batch_duration_s=2.0, batch_repeats=1)
 
 
 # ------------------------------------------------------------------------------ MPC
@@ -424,10 +428,12 @@ cornering_stiffness_scale = 1.3
 """
 
 
-def batch_speedup(runs: int = 24, duration_s: float = 40.0, workers: tuple[int, ...] = (1, 2)) -> dict[str, Any]:
+def batch_speedup(runs: int = 24, duration_s: float = 40.0, workers: tuple[int, ...] = (1, 2),
+                  repeats: int = 1) -> dict[str, Any]:
     """Wall time of the same batch (``runs`` free-flow MPC runs of `BATCH_SCENARIO`, seeds
     1..runs, ``duration_s`` each) on each number of local worker processes, process
-    start-up included; a fresh output folder each time."""
+    start-up included; a fresh output folder each time; ``repeats`` interleaved rounds,
+    the best of each worker count kept."""
     from predcomp.batch import plan_batch, run_batch
 
     walls: dict[int, float] = {}
@@ -438,13 +444,17 @@ def batch_speedup(runs: int = 24, duration_s: float = 40.0, workers: tuple[int, 
         (src / "bench.toml").write_text(BATCH_SCENARIO.format(
             net=REPO / "sumo_nets" / "motorway_straight" / "motorway_straight.net.xml", duration_s=duration_s))
         plan = plan_batch([src], ["mpc"], ["free"], list(range(1, runs + 1)))
-        for n in workers:
-            t0 = time.perf_counter()
-            result = run_batch(plan, d / f"out{n}", executor="local", workers=n)
-            walls[n] = time.perf_counter() - t0
-            if result.failed:
-                logger.warning("bench batch with %d workers: %d runs failed", n, result.failed)
-    out: dict[str, Any] = {"runs": runs, "duration_s": duration_s, "wall_s": {str(k): v for k, v in walls.items()}}
+        all_walls: dict[int, list[float]] = {n: [] for n in workers}
+        for r in range(max(1, repeats)):
+            for n in workers:
+                t0 = time.perf_counter()
+                result = run_batch(plan, d / f"out{n}-{r}", executor="local", workers=n)
+                all_walls[n].append(time.perf_counter() - t0)
+                if result.failed:
+                    logger.warning("bench batch with %d workers: %d runs failed", n, result.failed)
+        walls = {n: min(v) for n, v in all_walls.items()}
+    out: dict[str, Any] = {"runs": runs, "duration_s": duration_s, "wall_s": {str(k): v for k, v in walls.items()},
+                           "all_wall_s": {str(k): v for k, v in all_walls.items()}}
     if 1 in walls and 2 in walls:
         out["speedup_2_workers"] = walls[1] / walls[2]
     return out
@@ -570,7 +580,7 @@ def run_bench(settings: BenchSettings | None = None,
         details["estimators"] = ec
 
         say("batch on 1 and on 2 worker processes")
-        bs = batch_speedup(s.batch_runs, s.batch_duration_s)
+        bs = batch_speedup(s.batch_runs, s.batch_duration_s, repeats=s.batch_repeats)
         out["batch_speedup_2_workers"] = bs.get("speedup_2_workers", math.nan)
         details["batch"] = bs
         blas = [{k: v for k, v in lib.items() if k in ("internal_api", "num_threads", "version")}
