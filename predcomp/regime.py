@@ -159,8 +159,9 @@ def sensitivity_markdown(sens: pd.DataFrame) -> list[str]:
     if sens.empty:
         return []
     red = reductions(sens, ["variant", "speed_change_mps"])
-    lines = ["", "## How far one run can be trusted (test runs at ±0.01–0.02 m/s)", "",
-             "The same test manoeuvres with the speed changed by a few cm/s: the spread of the RMS "
+    changes = ", ".join(f"{dv:+g}" for dv in sorted(set(sens["speed_change_mps"])))
+    lines = ["", "## How far one run can be trusted (the test runs at slightly other speeds)", "",
+             f"The same test manoeuvres with the speed changed by {changes} m/s: the spread of the RMS "
              "reduction is the run-to-run uncertainty of the closed-loop figures above.", "",
              "| variant | controller | RMS reduction: min | median | max |", "|---|---|---|---|---|"]
     for (variant, ctrl), part in red.groupby(["variant", "controller"], sort=False):

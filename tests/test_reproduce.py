@@ -80,6 +80,7 @@ def test_small_reproduce_writes_the_comparison(folders):
     lo, hi = data["half_rms_reduction_pct_range"]
     assert lo == hi  # one perturbation: a range of one value
     assert "## Where compensation helps" in md and "## How far one run can be trusted" in md
+    assert "changed by +0.01 m/s" in md
     # the test runs never reach training
     train_runs = set(pd.read_csv(out / "train_data.csv", usecols=["run"])["run"])
     assert train_runs == {"t_half_60", "t_straight", "t_075_70"}
