@@ -107,6 +107,11 @@ def ridge_path(h: np.ndarray, targets: np.ndarray, c_values) -> list[np.ndarray]
     list of numpy.ndarray
         One (l, t) weight matrix per C.
     """
+    return _ridge_svd(*_ridge_args(h, targets, c_values))
+
+
+def _ridge_args(h, targets, c_values) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Checked (H, L, [C, ...]) of `ridge_path` / `ridge_solve`."""
     h = _check_matrix("H", h)
     targets = _check_matrix("targets", targets)
     if h.shape[0] != targets.shape[0]:
@@ -114,6 +119,10 @@ def ridge_path(h: np.ndarray, targets: np.ndarray, c_values) -> list[np.ndarray]
     cs = [float(c) for c in c_values]
     if not cs or any(not c > 0 or not np.isfinite(c) for c in cs):
         raise UsageError(f"C must be finite and > 0, got {cs}")
+    return h, targets, cs
+
+
+def _ridge_svd(h: np.ndarray, targets: np.ndarray, cs: list[float]) -> list[np.ndarray]:
     u, s, vt = np.linalg.svd(h, full_matrices=False)
     ut_l = u.T @ targets
     return [vt.T @ ((s / (s * s + 1.0 / c))[:, None] * ut_l) for c in cs]
@@ -129,12 +138,7 @@ def ridge_solve(h: np.ndarray, targets: np.ndarray, c: float) -> np.ndarray:
     `CHOLESKY_MAX_CONDITION`, else `ridge_path` (SVD). Same arguments as `ridge_path`."""
     import scipy.linalg
 
-    h = _check_matrix("H", h)
-    targets = _check_matrix("targets", targets)
-    if h.shape[0] != targets.shape[0]:
-        raise UsageError(f"H has {h.shape[0]} rows, targets {targets.shape[0]}")
-    if not (c > 0 and np.isfinite(c)):
-        raise UsageError(f"C must be finite and > 0, got {c}")
+    h, targets, (c,) = _ridge_args(h, targets, [c])
     gram = h.T @ h
     if 1.0 + c * float(np.trace(gram)) <= CHOLESKY_MAX_CONDITION:
         gram[np.diag_indices_from(gram)] += 1.0 / c
@@ -143,7 +147,7 @@ def ridge_solve(h: np.ndarray, targets: np.ndarray, c: float) -> np.ndarray:
             return scipy.linalg.cho_solve(factor, h.T @ targets, check_finite=False)
         except np.linalg.LinAlgError:  # not numerically positive definite after all
             logger.debug("ridge_solve: Cholesky failed, using the SVD")
-    return ridge_path(h, targets, [c])[0]
+    return _ridge_svd(h, targets, [c])[0]
 
 
 @dataclass(frozen=True)
