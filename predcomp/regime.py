@@ -49,14 +49,6 @@ def dlc_variant(base: Scenario, amplitude_scale: float, speed_mps: float, name: 
         ego=dataclasses.replace(base.ego, speed_mps=speed_mps))
 
 
-def _run(sc: Scenario, controller: str, estimators: dict) -> dict:
-    from predcomp.cosim import run_scenario
-    from predcomp.reproduce import maneuver_metrics
-
-    r = run_scenario(sc, controller, estimators=estimators)
-    return maneuver_metrics(r.trace, sc, r.outcome.status)
-
-
 def regime_map(base: Scenario, tests: list[Scenario], estimators: dict,
                grid: tuple[tuple[float, float], ...] = REGIME_GRID,
                controllers: tuple[str, ...] = REGIME_CONTROLLERS, progress=None) -> pd.DataFrame:
@@ -67,6 +59,8 @@ def regime_map(base: Scenario, tests: list[Scenario], estimators: dict,
     UsageError
         If a grid point is one of the test runs (same amplitude and speed).
     """
+    from predcomp.reproduce import run_metrics
+
     say = progress or (lambda line: None)
     taken = {(t.reference.amplitude_scale, round(t.ego.speed_mps, 3)) for t in tests}
     rows = []
@@ -77,7 +71,7 @@ def regime_map(base: Scenario, tests: list[Scenario], estimators: dict,
         say(f"regime map: DLC x{amplitude:g} at {kmh:g} km/h")
         for ctrl in controllers:
             rows.append({"amplitude_scale": amplitude, "speed_kmh": kmh, "controller": ctrl,
-                         **_run(sc, ctrl, estimators)})
+                         **run_metrics(sc, ctrl, estimators)})
     return pd.DataFrame(rows)
 
 
@@ -85,6 +79,8 @@ def sensitivity(tests: dict[str, Scenario], estimators: dict,
                 perturbations_mps: tuple[float, ...] = SPEED_PERTURBATIONS_MPS,
                 controllers: tuple[str, ...] = SENSITIVITY_CONTROLLERS, progress=None) -> pd.DataFrame:
     """Each test scenario re-run at its speed + each perturbation with each controller."""
+    from predcomp.reproduce import run_metrics
+
     say = progress or (lambda line: None)
     rows = []
     for prefix, base in tests.items():
@@ -94,7 +90,7 @@ def sensitivity(tests: dict[str, Scenario], estimators: dict,
             say(f"sensitivity: {base.name} at {dv:+g} m/s")
             for ctrl in controllers:
                 rows.append({"variant": prefix or "paper_", "speed_change_mps": dv, "controller": ctrl,
-                             **_run(sc, ctrl, estimators)})
+                             **run_metrics(sc, ctrl, estimators)})
     return pd.DataFrame(rows)
 
 

@@ -130,6 +130,14 @@ def maneuver_metrics(trace: pd.DataFrame, scenario: Scenario, status: str) -> di
     }
 
 
+def run_metrics(scenario: Scenario, controller: str, estimators: dict) -> dict:
+    """`maneuver_metrics` of one run of ``controller`` on ``scenario`` (nothing written)."""
+    from predcomp.cosim import run_scenario
+
+    r = run_scenario(scenario, controller, estimators=estimators)
+    return maneuver_metrics(r.trace, scenario, r.outcome.status)
+
+
 def _pct(new: float, old: float) -> float:
     return 100.0 * (old - new) / old if old and math.isfinite(old) and math.isfinite(new) else math.nan
 
@@ -291,9 +299,8 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
             for mult in KP_MULTIPLES:
                 for ctrl in ("mpc+oracle", "mpc+elm"):
                     sc = _with_kp_multiple(sweep_sc, mult)
-                    r = run_scenario(sc, ctrl, estimators=models)
-                    mm = maneuver_metrics(r.trace, sc, r.outcome.status)
-                    sweep_rows.append({"kp_multiple": mult, "controller": ctrl, **mm})
+                    sweep_rows.append({"kp_multiple": mult, "controller": ctrl,
+                                       **run_metrics(sc, ctrl, models)})
 
     # closed loop on the test scenarios
     runs_rows = []
