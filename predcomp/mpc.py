@@ -1075,7 +1075,7 @@ class PathTrackingMpc:
         """
         t0 = time.perf_counter()
         cfg = self.config
-        nc, np_ = cfg.control_horizon_steps, cfg.horizon_steps
+        nc = cfg.control_horizon_steps
         umax = cfg.steer_max_rad
         problem = self._check_inputs(state, ref)
         u_prev_raw = self._u_prev if self._u_prev is not None else state.steer_rad
