@@ -285,19 +285,20 @@ def _model_kind_needed(controller: str) -> str | None:
     return None if kind in (None, "oracle") else kind
 
 
-def _model_kinds(model_files: Sequence[str]) -> tuple[set[str], list[str]]:
-    kinds: set[str] = set()
+def _load_models(model_files: Sequence[str]) -> tuple[dict[str, object], list[str]]:
+    """The loaded models by path, and the problems of those that do not load."""
+    models: dict[str, object] = {}
     problems: list[str] = []
     if not model_files:
-        return kinds, problems
+        return models, problems
     from predcomp.estimators import load_model
 
     for f in model_files:
         try:
-            kinds.add(load_model(f).kind)
+            models[f] = load_model(f)
         except UsageError as exc:
             problems.append(f"--model {f}: {exc}")
-    return kinds, problems
+    return models, problems
 
 
 def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = None,
@@ -338,7 +339,8 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
 
     model_files = tuple(str(Path(m).resolve()) for m in models)
     problems = [f"--model: file not found: {m}" for m in model_files if not Path(m).is_file()]
-    kinds, model_problems = _model_kinds([m for m in model_files if Path(m).is_file()])
+    models_by_path, model_problems = _load_models([m for m in model_files if Path(m).is_file()])
+    kinds = {m.kind for m in models_by_path.values()}
     problems += model_problems
     requested = controllers
     controllers = _parse_names(controllers, default_controllers("elm" in kinds))
@@ -370,6 +372,10 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
             problems.append(f"--controllers: '{c}' needs a trained {kind} model: give --model FILE "
                             f"(`predcomp train` writes one) or [estimator] model_file in "
                             f"{', '.join(lacking)}")
+    if any(_is_compensated(c) for c in controllers):  # as `run --model` checks them
+        from predcomp.scenario import model_feature_problems
+
+        problems += [p for sc in scenarios for p in model_feature_problems(sc, models_by_path)]
     if problems:
         raise UsageError("\n".join(problems))
     if requested is None and "mpc+elm" not in controllers:

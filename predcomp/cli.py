@@ -159,7 +159,13 @@ def _summary_line(m: dict) -> str:
     return (f"{m['scenario']:24s} {m['controller']:13s} {m['status']:14s} "
             f"RMS {m['rms_lat_err_m']:.3f} m  max {m['max_abs_lat_err_m']:.3f} m{x80_text}  "
             f"steer {m['max_abs_steer_rad']:.3f} rad  QP fails {m['qp_fail_count']}  "
-            f"{m['realtime_factor']:.0f}x real time")
+            f"{_times(m['realtime_factor'])} real time")
+
+
+def _times(factor: float) -> str:
+    """A real-time factor as text: whole numbers from 10x, two significant digits below
+    (a slow run on a large net shows 0.2x, not 0x)."""
+    return f"{factor:.0f}x" if factor >= 10 else f"{factor:.2g}x"
 
 
 def _cmd_run(args: argparse.Namespace) -> int:

@@ -34,6 +34,21 @@ def test_model_option_is_checked_against_the_scenarios_features(tmp_path, capsys
     assert f"--model {model}: model was trained on feature set 'invariant', the scenario asks for 'paper'" in err
 
 
+def test_batch_model_option_is_checked_against_the_scenarios_features(tmp_path, capsys):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(CURVE.read_text().replace('net = "', f'net = "{REPO}/')
+                        + '\n[estimator]\nfeatures = "paper"\n')
+    model = MODELS / "invariant_elm.npz"
+    assert main(["batch", str(scenario), "--controllers", "mpc,mpc+elm", "--model", str(model),
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"--model {model}: model was trained on feature set 'invariant', the scenario asks for 'paper'" in err
+    assert not (tmp_path / "o").exists()  # refused before any run
+    # without a compensated controller the model is unused, so nothing to refuse
+    assert main(["batch", str(scenario), "--controllers", "mpc", "--model", str(model), "--contexts", "free",
+                 "--seeds", "1", "--out", str(tmp_path / "p")]) == 0
+
+
 def test_gui_without_a_display_exits_2_with_the_fix(monkeypatch, tmp_path, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)

@@ -1,5 +1,5 @@
 """`predcomp batch` progress and logs: lines on a non-terminal stderr, Dask quiet by default,
-the ``pending`` status documented. The batch itself is replaced by a stub (no SUMO)."""
+the ``pending`` status documented, the run summary's real-time factor. The batch itself is replaced by a stub (no SUMO)."""
 
 import io
 import logging
@@ -77,3 +77,11 @@ def test_pending_is_documented(capsys):
     assert "pending for a run not run yet" in help_text
     assert "worker_died" in help_text
     assert "``pending`` for a run not run yet" in " ".join(batch_mod.__doc__.split())
+
+
+def test_summary_shows_a_slow_real_time_factor_instead_of_0x():
+    from predcomp.cli import _times
+
+    assert _times(0.21) == "0.21x"  # a large net at 0.2x real time printed "0x" before
+    assert _times(3.456) == "3.5x"
+    assert _times(67.4) == "67x"
