@@ -72,6 +72,9 @@ class ControlOutput:
         The QP's status (``"none"`` for baselines).
     fallback
         True when the MPC's QP failed and the fallback produced the output.
+    degraded
+        True when the MPC's step was degraded (`predcomp.mpc.MpcResult.degraded`: the
+        slip envelope dropped, or the fallback used); False for baselines.
     failed
         True when the MPC reached its limit of consecutive failures (run outcome).
     reason
@@ -91,6 +94,7 @@ class ControlOutput:
     controller_s: float
     pred_err_hat_m: float = math.nan
     comp_gate: float = math.nan
+    degraded: bool = False
 
 
 @dataclass(frozen=True)
@@ -219,7 +223,7 @@ class MpcStack:
         predicted = _reported_prediction(self.mpc, state, ref, r, self.error_reference)
         return ControlOutput(
             steer_cmd_rad=r.steer_rad, steer_mpc_rad=r.steer_rad, steer_comp_rad=0.0,
-            predicted_next=predicted, qp_status=r.qp_status, fallback=r.used_fallback,
+            predicted_next=predicted, qp_status=r.qp_status, fallback=r.used_fallback, degraded=r.degraded,
             failed=r.status == "failed", reason=r.reason, controller_s=time.perf_counter() - t0,
         )
 
@@ -348,7 +352,7 @@ class CompensatedStack:
         predicted = _reported_prediction(self.mpc, state, ref, r, self.error_reference)
         return ControlOutput(
             steer_cmd_rad=r.steer_rad + u_c, steer_mpc_rad=r.steer_rad, steer_comp_rad=u_c,
-            predicted_next=predicted, qp_status=r.qp_status, fallback=r.used_fallback,
+            predicted_next=predicted, qp_status=r.qp_status, fallback=r.used_fallback, degraded=r.degraded,
             failed=r.status == "failed", reason=r.reason, controller_s=time.perf_counter() - t0,
             pred_err_hat_m=e_hat.get("pred_err_lat_m", math.nan), comp_gate=weight,
         )

@@ -95,7 +95,7 @@ TRACE_COLUMNS = (
     "lat_err_m", "heading_err_rad", "pred_err_lat_m", "pred_err_hat_m", "pred_err_x_m",
     "pred_err_y_m", "pred_err_yaw_rad", "pred_err_vy_mps", "pred_err_yaw_rate_radps",
     "slip_ratio_fl", "slip_ratio_fr", "lat_accel_mps2", "qp_status", "qp_fallback",
-    "controller_ms", "sumo_pos_err_m", "lead_gap_m", "lead_speed_mps",
+    "mpc_degraded", "controller_ms", "sumo_pos_err_m", "lead_gap_m", "lead_speed_mps",
     # the reference path's edge and lane (what the ego is meant to drive on) ...
     "ref_edge_id", "ref_lane_index",
     # ... and SUMO's edge and lane of the ego after its moveToXY ("" / -1 off road)
@@ -436,7 +436,7 @@ class EgoDriver:
             "pred_err_yaw_rate_radps": float(err[4]),
             "slip_ratio_fl": out["slip_ratio_fl"], "slip_ratio_fr": out["slip_ratio_fr"],
             "lat_accel_mps2": out["lat_accel_mps2"], "qp_status": ctrl.qp_status,
-            "qp_fallback": ctrl.fallback, "controller_ms": 1e3 * ctrl.controller_s,
+            "qp_fallback": ctrl.fallback, "mpc_degraded": ctrl.degraded, "controller_ms": 1e3 * ctrl.controller_s,
             "ref_edge_id": str(self.course.path.edge_id[k]),
             "ref_lane_index": int(self.course.path.lane_index[k]),
             "lane_change_dir": self._lane_change_dir, "comp_gate": ctrl.comp_gate,

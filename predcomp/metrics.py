@@ -53,7 +53,7 @@ def tracking_metrics(trace: pd.DataFrame, dt_s: float, station_x_m: float | None
     ----------
     trace
         One row per control step with at least the columns lat_err_m,
-        heading_err_rad, steer_cmd_rad, vx_mps, s_m, qp_fallback, controller_ms,
+        heading_err_rad, steer_cmd_rad, vx_mps, s_m, qp_fallback, mpc_degraded, controller_ms,
         sumo_pos_err_m, lead_gap_m, lead_speed_mps, maneuver_x_m, lane_change_dir.
     dt_s
         Control period, s (for the steering rate).
@@ -86,6 +86,8 @@ def tracking_metrics(trace: pd.DataFrame, dt_s: float, station_x_m: float | None
         "lat_err_at_x80_m": (value_at_station(col["maneuver_x_m"], col["lat_err_m"], station_x_m)
                              if station_x_m is not None else math.nan),
         "qp_fail_count": int(trace["qp_fallback"].astype(bool).sum()),
+        # steps the MPC degraded to stay within its bound (envelope dropped or fallback)
+        "mpc_degraded_steps": int(trace["mpc_degraded"].astype(bool).sum()),
         "controller_p50_ms": float(np.percentile(timing, 50)) if timing.size else math.nan,
         "controller_p99_ms": float(np.percentile(timing, 99)) if timing.size else math.nan,
         "min_gap_m": float(gaps.min()) if gaps.size else math.inf,

@@ -124,6 +124,7 @@ def test_max_iter_one_falls_back_counts_and_ends_after_k_failures(scenario):
     assert "max_iter" in result.outcome.reason
     assert len(tr) == K  # the K-th consecutive failure ends the run
     assert tr["qp_fallback"].all() and result.metrics["qp_fail_count"] == K
+    assert tr["mpc_degraded"].all() and result.metrics["mpc_degraded_steps"] == K  # a fallback is degraded
     assert set(tr["qp_status"]) == {"max_iter_reached"}  # finite but wrong: never "solved"
     assert np.isfinite(tr["steer_cmd_rad"]).all()
 
@@ -138,6 +139,7 @@ def test_a_few_faulty_steps_use_the_fallback_and_the_run_goes_on(scenario, clean
     assert result.metrics["qp_fail_count"] == len(faulty)
     bad = tr.index[tr["qp_fallback"]]
     assert set(bad) == faulty
+    assert set(tr.index[tr["mpc_degraded"]]) == faulty and result.metrics["mpc_degraded_steps"] == len(faulty)
     # never a stale "solved": the faulty steps carry the fault's own status
     assert set(tr.loc[sorted(faulty), "qp_status"]) <= EXPECTED_STATUS[fault]
     # the fallback shifts the previous plan: the steering stays continuous and finite
@@ -172,3 +174,31 @@ def test_fallback_count_is_consecutive_not_total(scenario, monkeypatch):
     result = run_scenario(scenario, "mpc")
     assert result.outcome.status == "completed"
     assert result.metrics["qp_fail_count"] == 2 * K - 2
+
+
+def test_clean_run_has_no_degraded_step(clean):
+    assert not clean.trace["mpc_degraded"].any()
+    assert clean.metrics["mpc_degraded_steps"] == 0
+
+
+def test_envelope_dropped_steps_are_degraded_not_fallbacks(scenario, monkeypatch):
+    # a step that solved only without the slip envelope (`MpcResult.envelope_dropped`) is
+    # degraded but used no fallback: the trace and the metrics tell the two apart
+    dropped = {5, 6, 30}
+    step_of = {"k": -1}
+    orig_step = mpc_mod.PathTrackingMpc.step
+
+    def step(self, *args, **kwargs):
+        step_of["k"] += 1
+        res = orig_step(self, *args, **kwargs)
+        if step_of["k"] in dropped:
+            res = dataclasses.replace(res, envelope_dropped=True, degraded=True)
+        return res
+
+    monkeypatch.setattr(mpc_mod.PathTrackingMpc, "step", step)
+    result = run_scenario(scenario, "mpc")
+    tr = result.trace
+    assert result.outcome.status == "completed", result.outcome.reason
+    assert set(tr.index[tr["mpc_degraded"]]) == dropped
+    assert not tr["qp_fallback"].any() and result.metrics["qp_fail_count"] == 0
+    assert result.metrics["mpc_degraded_steps"] == len(dropped)
