@@ -30,15 +30,7 @@ from predcomp.course import Course, build_course, lane_blend_offsets, lanes_left
 from predcomp.drivable import DrivableSpan, drivable_span, footprint_overhang_m
 from predcomp.errors import SumoError
 from predcomp.features import step_inputs
-from predcomp.interaction import (
-    Box,
-    ConflictTracker,
-    Follower,
-    box_from_front_bumper,
-    box_gap,
-    footprint_lanes,
-    time_to_collision_s,
-)
+from predcomp.interaction import ConflictTracker, Follower, footprint_lanes, nearby_contacts
 from predcomp.metrics import interaction_metrics, tracking_metrics
 from predcomp.mpc import VehicleState, lateral_prediction_error_m, prediction_error
 from predcomp.reference import OffsetSum
@@ -668,21 +660,19 @@ class EgoSession:
         x, y, yaw = row["x_m"], row["y_m"], row["yaw_rad"]
         c, s = math.cos(yaw), math.sin(yaw)
         centre_ahead_m = driver.cg_to_front_bumper_m - 0.5 * v.length_m  # CG to footprint centre
-        ego = Box(x + centre_ahead_m * c, y + centre_ahead_m * s, yaw, v.length_m, v.width_m)
-        ego_v = (row["vx_mps"] * c - row["vy_mps"] * s, row["vx_mps"] * s + row["vy_mps"] * c)
+        ego_x, ego_y = x + centre_ahead_m * c, y + centre_ahead_m * s
+        ego_vx, ego_vy = row["vx_mps"] * c - row["vy_mps"] * s, row["vx_mps"] * s + row["vy_mps"] * c
         gap_any, ttc_any = math.inf, math.inf
         behind: dict[int, tuple[float, Follower]] = {}
-        for nb in obs.nearby:
-            box = box_from_front_bumper(nb.front_bumper_x_m, nb.front_bumper_y_m, nb.yaw_rad,
-                                        nb.length_m, nb.width_m)
-            gap, p_ego, p_nb = box_gap(ego, box)
-            nb_v = (nb.speed_mps * math.cos(nb.yaw_rad), nb.speed_mps * math.sin(nb.yaw_rad))
-            gap_any = min(gap_any, gap)
-            ttc_any = min(ttc_any, time_to_collision_s(gap, p_ego, p_nb, ego_v, nb_v))
-            ds = (box.x_m - ego.x_m) * c + (box.y_m - ego.y_m) * s  # its centre along the ego's heading
-            if ds < 0.0 and (nb.lane_offset not in behind or ds > behind[nb.lane_offset][0]):
-                behind[nb.lane_offset] = (ds, Follower(nb.vehicle_id, nb.lane_offset, gap, nb.speed_mps,
-                                                       nb.accel_mps2))
+        if obs.nearby:
+            table = np.array([(nb.front_bumper_x_m, nb.front_bumper_y_m, math.cos(nb.yaw_rad), math.sin(nb.yaw_rad),
+                               nb.length_m, nb.width_m, nb.speed_mps) for nb in obs.nearby])
+            contacts = nearby_contacts(ego_x, ego_y, c, s, v.length_m, v.width_m, ego_vx, ego_vy, table)
+            gap_any, ttc_any = float(contacts[:, 0].min()), float(contacts[:, 1].min())
+            for nb, (gap, _, ds) in zip(obs.nearby, contacts.tolist()):  # ds: its centre along the ego's heading
+                if ds < 0.0 and (nb.lane_offset not in behind or ds > behind[nb.lane_offset][0]):
+                    behind[nb.lane_offset] = (ds, Follower(nb.vehicle_id, nb.lane_offset, gap, nb.speed_mps,
+                                                           nb.accel_mps2))
         # the footprint's lanes: SUMO's lateral offset is the front bumper's; the centre is
         # half a length behind it, turned by the heading to the lane
         dpsi = driver.heading_to_lane_rad

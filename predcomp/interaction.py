@@ -6,6 +6,10 @@ Pure geometry and book-keeping on plain numbers (no SUMO import): the loop
 has the same fields as `Box` plus speed and acceleration) once per step and writes
 the results into the trace; `predcomp.metrics` reduces the trace.
 
+The loop computes the gaps, times to collision and along-track offsets of all nearby
+vehicles in one call of `nearby_contacts` (numba); `box_gap` and `time_to_collision_s`
+are its specification in plain Python, and a test holds the two equal bit for bit.
+
 Footprints are rectangles (centre, yaw, length, width). The gap between two is the
 Euclidean distance between them (0 when they overlap); the time to collision is that
 gap over the speed at which it closes, the relative velocity projected on the line
@@ -23,6 +27,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
 
 #: MOBIL's safe-braking limit for the new follower after a lane change, m/s^2
 #: (Kesting et al. 2007, Table 1: b_safe = 4 m/s^2).
@@ -110,6 +117,108 @@ def time_to_collision_s(gap_m: float, p_a: tuple[float, float], p_b: tuple[float
     ux, uy = (p_b[0] - p_a[0]) / gap_m, (p_b[1] - p_a[1]) / gap_m  # from a towards b
     closing = (v_a[0] - v_b[0]) * ux + (v_a[1] - v_b[1]) * uy
     return gap_m / closing if closing > 1e-3 else math.inf
+
+
+# Columns of the `nearby_contacts` input, one row per nearby vehicle.
+NB_X, NB_Y, NB_COS, NB_SIN, NB_LENGTH, NB_WIDTH, NB_SPEED = range(7)
+
+
+@njit(cache=True)
+def _corners_into(x, y, c, s, length, width, out):
+    """`Box.corners` of a box with yaw cosine c and sine s, written into out (4 x 2)."""
+    hl, hw = 0.5 * length, 0.5 * width
+    for k in range(4):
+        a = hl if k == 0 or k == 3 else -hl
+        b = hw if k < 2 else -hw
+        out[k, 0] = x + c * a - s * b
+        out[k, 1] = y + s * a + c * b
+
+
+@njit(cache=True)
+def _axis_separates(poly, ca, cb):
+    """True if an edge normal of ``poly`` separates ca and cb (`_separated`'s inner loop)."""
+    for i in range(4):
+        j = (i + 1) % 4
+        nx, ny = poly[j, 1] - poly[i, 1], poly[i, 0] - poly[j, 0]
+        amax = bmax = -np.inf
+        amin = bmin = np.inf
+        for k in range(4):
+            pa = nx * ca[k, 0] + ny * ca[k, 1]
+            pb = nx * cb[k, 0] + ny * cb[k, 1]
+            amax, amin = max(amax, pa), min(amin, pa)
+            bmax, bmin = max(bmax, pb), min(bmin, pb)
+        if amax < bmin or bmax < amin:
+            return True
+    return False
+
+
+@njit(cache=True)
+def _gap_of(ca, cb, ax, ay, bx, by):
+    """`box_gap` on corner arrays: (gap, closest point on a x, y, on b x, y)."""
+    if not (_axis_separates(ca, ca, cb) or _axis_separates(cb, ca, cb)):
+        return 0.0, ax, ay, bx, by
+    best, pax, pay, pbx, pby = np.inf, 0.0, 0.0, 0.0, 0.0
+    for side in range(2):  # vertices of a against b's edges, then of b against a's
+        p_poly, q_poly = (ca, cb) if side == 0 else (cb, ca)
+        for v in range(4):
+            px, py = p_poly[v, 0], p_poly[v, 1]
+            for i in range(4):
+                j = (i + 1) % 4
+                x0, y0, x1, y1 = q_poly[i, 0], q_poly[i, 1], q_poly[j, 0], q_poly[j, 1]
+                dx, dy = x1 - x0, y1 - y0
+                den = dx * dx + dy * dy
+                t = 0.0 if den <= 0.0 else max(0.0, min(1.0, ((px - x0) * dx + (py - y0) * dy) / den))
+                qx, qy = x0 + t * dx, y0 + t * dy
+                d2 = (px - qx) ** 2 + (py - qy) ** 2
+                if d2 < best:
+                    best = d2
+                    if side == 0:
+                        pax, pay, pbx, pby = px, py, qx, qy
+                    else:
+                        pax, pay, pbx, pby = qx, qy, px, py
+    return math.sqrt(best), pax, pay, pbx, pby
+
+
+@njit(cache=True)
+def nearby_contacts(ego_x_m, ego_y_m, ego_cos, ego_sin, ego_length_m, ego_width_m, ego_vx_mps, ego_vy_mps, nb):
+    """Footprint gap (`box_gap`), time to collision (`time_to_collision_s`) and the centre's
+    offset along the ego's heading of every nearby vehicle, in one call.
+
+    Parameters
+    ----------
+    ego_x_m, ego_y_m, ego_cos, ego_sin, ego_length_m, ego_width_m
+        The ego's footprint: centre, m, cosine and sine of its yaw, length and width, m.
+    ego_vx_mps, ego_vy_mps
+        The ego's velocity, world frame, m/s.
+    nb
+        One row per vehicle: front-bumper x, y (m), cosine and sine of its yaw, length,
+        width (m), speed (m/s) (columns `NB_X` ... `NB_SPEED`).
+
+    Returns
+    -------
+    ndarray (n, 3)
+        Per vehicle: gap (m), time to collision (s, inf when not closing) and the offset
+        of its centre ahead of the ego's centre along the ego's heading (m).
+    """
+    n = nb.shape[0]
+    out = np.empty((n, 3))
+    ca, cb = np.empty((4, 2)), np.empty((4, 2))
+    _corners_into(ego_x_m, ego_y_m, ego_cos, ego_sin, ego_length_m, ego_width_m, ca)
+    for i in range(n):
+        c, s, length = nb[i, NB_COS], nb[i, NB_SIN], nb[i, NB_LENGTH]
+        h = 0.5 * length  # `box_from_front_bumper`
+        bx, by = nb[i, NB_X] - h * c, nb[i, NB_Y] - h * s
+        _corners_into(bx, by, c, s, length, nb[i, NB_WIDTH], cb)
+        gap, pax, pay, pbx, pby = _gap_of(ca, cb, ego_x_m, ego_y_m, bx, by)
+        ttc = np.inf
+        if gap > 0.0:  # `time_to_collision_s`
+            ux, uy = (pbx - pax) / gap, (pby - pay) / gap
+            closing = (ego_vx_mps - nb[i, NB_SPEED] * c) * ux + (ego_vy_mps - nb[i, NB_SPEED] * s) * uy
+            if closing > 1e-3:
+                ttc = gap / closing
+        out[i, 0], out[i, 1] = gap, ttc
+        out[i, 2] = (bx - ego_x_m) * ego_cos + (by - ego_y_m) * ego_sin
+    return out
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,10 @@
 
 import math
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from predcomp.interaction import (
     B_SAFE_MPS2,
@@ -13,6 +16,7 @@ from predcomp.interaction import (
     box_gap,
     braking_demand_mps2,
     footprint_lanes,
+    nearby_contacts,
     time_to_collision_s,
 )
 
@@ -99,3 +103,38 @@ def test_demand_above_b_safe_counts_without_measured_braking():
     tr.step("e", 1, frozenset({0}), 20.0, [])
     # 32 m/s closing on 20 m/s within 15 m: 144 / 30 = 4.8 m/s^2 > 4
     assert tr.step("e", 1, frozenset({0, -1}), 20.0, [_follower("car", -1, 15.0, 32.0, 0.0)]) == 1
+
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(ego=st.tuples(st.floats(-50, 50, **finite), st.floats(-50, 50, **finite), st.floats(-4, 4, **finite),
+                     st.floats(3, 6, **finite), st.floats(1.5, 2.5, **finite), st.floats(-40, 40, **finite),
+                     st.floats(-5, 5, **finite)),
+       others=st.lists(st.tuples(st.floats(-60, 60, **finite), st.floats(-60, 60, **finite),
+                                 st.floats(-4, 4, **finite), st.floats(3, 18, **finite),
+                                 st.floats(1.5, 2.6, **finite), st.floats(0, 40, **finite)), min_size=1, max_size=6))
+def test_nearby_contacts_equals_box_gap_and_ttc_bit_for_bit(ego, others):
+    # the loop's numba kernel against its plain-Python specification (exact equality:
+    # the trace must not change with the implementation)
+    x, y, yaw, length, width, vx, vy = ego
+    c, s = math.cos(yaw), math.sin(yaw)
+    ego_box, ego_v = Box(x, y, yaw, length, width), (vx * c - vy * s, vx * s + vy * c)
+    table = np.array([(fx, fy, math.cos(a), math.sin(a), ln, w, v) for fx, fy, a, ln, w, v in others])
+    got = nearby_contacts(x, y, c, s, length, width, ego_v[0], ego_v[1], table)
+    for (fx, fy, a, ln, w, v), (gap, ttc, ds) in zip(others, got.tolist()):
+        box = box_from_front_bumper(fx, fy, a, ln, w)
+        want_gap, pa, pb = box_gap(ego_box, box)
+        assert gap == want_gap
+        assert ttc == time_to_collision_s(want_gap, pa, pb, ego_v, (v * math.cos(a), v * math.sin(a)))
+        assert ds == (box.x_m - x) * c + (box.y_m - y) * s
+
+
+def test_nearby_contacts_of_an_overlap_and_a_closing_leader():
+    ego = Box(0.0, 0.0, 0.0, 4.5, 1.8)
+    # a car 10 m ahead bumper to bumper (front bumper at 14.5 + 2.25) closing at 5 m/s, one overlapping
+    table = np.array([(16.75, 0.0, 1.0, 0.0, 4.5, 1.8, 20.0), (1.0, 0.5, 1.0, 0.0, 4.5, 1.8, 20.0)])
+    got = nearby_contacts(ego.x_m, ego.y_m, 1.0, 0.0, ego.length_m, ego.width_m, 25.0, 0.0, table)
+    assert got[0, 0] == pytest.approx(10.0) and got[0, 1] == pytest.approx(2.0) and got[0, 2] == pytest.approx(14.5)
+    assert got[1, 0] == 0.0 and got[1, 1] == math.inf
