@@ -17,6 +17,7 @@ import numpy as np
 from predcomp.mpc import HorizonReference, VehicleState
 from predcomp.reference import DoubleLaneChange, LaneChange, LateralOffset, OffsetSum, apply_offset
 from predcomp.road import LANE_END_BLEND, NetInfo, ReferencePath
+from predcomp.scalar import index_at, interp_at
 
 GRAVITY_MPS2 = 9.81
 # Share of the friction limit mu*g the speed profile allows in road curves. 0.5 keeps
@@ -87,16 +88,16 @@ class Course:
 
     def lane_width_at(self, base_s_m: float) -> float:
         """Width of the lane-centre path's lane at a lane-centre arc length, m."""
-        i = min(int(np.searchsorted(self.lane_path.s_m, base_s_m)), len(self.lane_path.s_m) - 1)
+        i = min(index_at(self.lane_path.s_m, base_s_m), len(self.lane_path.s_m) - 1)
         return float(self.lane_path.lane_width_m[i])
 
     def base_s(self, path_s_m: float) -> float:
         """Lane-centre arc length at a `path` arc length, m."""
-        return float(np.interp(path_s_m, self.path.s_m, self.path.base_s_m))
+        return interp_at(path_s_m, self.path.s_m, self.path.base_s_m)
 
     def speed_limit_at(self, base_s_m: float) -> float:
         """Curvature speed limit at a lane-centre arc length, m/s."""
-        return float(np.interp(base_s_m, self.lane_path.s_m, self.speed_limit_mps))
+        return interp_at(base_s_m, self.lane_path.s_m, self.speed_limit_mps)
 
     def horizon(self, state: VehicleState, s_hint_m: float, steps: int, dt_s: float,
                 min_spacing_mps: float = 0.5) -> tuple[HorizonReference, float]:

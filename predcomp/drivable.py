@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from predcomp.road import ReferencePath
+from predcomp.scalar import index_at, interp_many
 
 
 #: The span on junctions, m: finite (np.interp between an infinite and a finite sample
@@ -113,7 +114,7 @@ def footprint_overhang_m(span: DrivableSpan, base_s_m: float, cg_offset_m: float
     width_m
         Vehicle width, m.
     """
-    i = min(int(np.searchsorted(span.s_m, base_s_m)), len(span.s_m) - 1)
+    i = min(index_at(span.s_m, base_s_m), len(span.s_m) - 1)
     kappa = float(span.curvature_1pm[i])
     c, s = math.cos(heading_to_path_rad), math.sin(heading_to_path_rad)
     hw = 0.5 * width_m
@@ -126,7 +127,7 @@ def footprint_overhang_m(span: DrivableSpan, base_s_m: float, cg_offset_m: float
             # curving left (second-order arc)
             lat.append(cg_offset_m + a * s + b * c - 0.5 * kappa * along * along)
     st = np.asarray(ds)
-    lo = np.interp(st, span.s_m, span.right_m)
-    hi = np.interp(st, span.s_m, span.left_m)
+    lo = interp_many(st, span.s_m, span.right_m)
+    hi = interp_many(st, span.s_m, span.left_m)
     la = np.asarray(lat)
     return float(max(np.max(la - hi), np.max(lo - la)))

@@ -26,6 +26,7 @@ from numba import njit
 from scipy.interpolate import make_lsq_spline
 
 from predcomp.errors import UsageError
+from predcomp.scalar import index_at
 
 logger = logging.getLogger(__name__)
 
@@ -319,8 +320,8 @@ class ReferencePath:
         if s_hint_m is None:
             lo, hi = 0, len(sv) - 1
         else:
-            lo = max(0, int(np.searchsorted(sv, s_hint_m - window_m)) - 1)
-            hi = min(len(sv) - 1, int(np.searchsorted(sv, s_hint_m + window_m)) + 1)
+            lo = max(0, index_at(sv, s_hint_m - window_m) - 1)
+            hi = min(len(sv) - 1, index_at(sv, s_hint_m + window_m) + 1)
             if hi - lo < 1:
                 lo, hi = max(0, min(lo, len(sv) - 2)), max(1, min(hi, len(sv) - 1))
         s, lat = _project(sv, self.x_m, self.y_m, self.heading_rad, self.curvature_1pm,

@@ -701,7 +701,8 @@ def nearby_vehicles(
         var = others[vid]
         pos, angle = var.get(_VAR_POSITION), var.get(_VAR_ANGLE)
         length, width, speed = var.get(_VAR_LENGTH), var.get(_VAR_WIDTH), var.get(_VAR_SPEED)
-        if pos is None or not all(_finite(v) for v in (pos[0], pos[1], angle, length, width, speed)):
+        if pos is None or not (_finite(pos[0]) and _finite(pos[1]) and _finite(angle) and _finite(length)
+                               and _finite(width) and _finite(speed)):
             continue
         accel = var.get(_VAR_ACCELERATION)
         lane_index = var.get(_VAR_LANE_INDEX, INVALID_INT_VALUE)

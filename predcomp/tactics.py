@@ -127,6 +127,14 @@ def lane_entries_m(ahead_m: np.ndarray, shift_m: np.ndarray, lane_width_m: float
     return out[0], out[1]
 
 
+def lane_entries_now_m(shift_m: float, lane_width_m: float, half_width_m: float) -> tuple[float, float]:
+    """`lane_entries_m` of the current station alone (``ahead_m = [0]``), without arrays:
+    the loop's lane-keeping case on every step. (0 where the body is over that lane line
+    already, else inf), m."""
+    edge = 0.5 * lane_width_m - half_width_m
+    return (0.0 if shift_m > edge else math.inf), (0.0 if shift_m < -edge else math.inf)
+
+
 def leaders_to_follow(obs, speed_mps: float, left_entry_m: float, right_entry_m: float,
                       ego_length_m: float, policy: OvertakePolicy | None = None,
                       commit_s: float = YIELD_COMMIT_S, *, yield_left_entry_m: float = math.inf,

@@ -30,6 +30,7 @@ from predcomp.tactics import (
     decide,
     following_accel_mps2,
     lane_entries_m,
+    lane_entries_now_m,
     leaders_to_follow,
     room_ahead_m,
     safe_following_speed_mps,
@@ -106,6 +107,15 @@ def test_lane_entries_of_a_planned_path():
     assert lane_entries_m(ahead, shift, 3.75, 0.9) == (31.0, math.inf)
     # a body edge that stays inside the lane (0.8 m + 0.9 m < 1.875 m) enters nothing
     assert lane_entries_m(ahead, np.full(101, -0.8), 3.75, 0.9) == (math.inf, math.inf)
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.975, 0.9751, -0.975, -0.9751, 2.0, -3.0, 1e-9])
+def test_lane_entries_now_is_lane_entries_at_the_current_station(shift):
+    # the loop's lane-keeping shortcut: the same answer as the array version at [0]
+    for width, half in ((3.75, 0.9), (3.2, 1.0), (2.0, 1.1)):
+        assert lane_entries_now_m(shift, width, half) == lane_entries_m(np.zeros(1), np.array([shift]), width, half)
+    assert lane_entries_now_m(1.0, 3.75, 0.9) == (0.0, math.inf)  # over the left lane line
+    assert lane_entries_now_m(-1.0, 3.75, 0.9) == (math.inf, 0.0)
 
 
 def test_side_leaders_count_where_the_path_enters_their_lane():
