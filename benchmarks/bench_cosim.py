@@ -29,11 +29,11 @@ def main() -> None:
     parser.add_argument("--controller", default="mpc")
     args = parser.parse_args()
     print(f"{'scenario':24s} {'rtf':>6s} {'loop rtf':>8s}  " +
-          "  ".join(f"{p + ' ms':>14s}" for p in PARTS))
+          "  ".join(f"{p + ' ms':>14s}" for p in (*PARTS, "other")))
     with threadpool_limits(1):
         for row in free_flow_loop(FREE_FLOW, args.repeats, args.controller):
             print(f"{row['scenario']:24s} {row['realtime_factor']:6.0f} {row['loop_realtime_factor']:8.0f}  "
-                  + "  ".join(f"{row[p + '_step_ms']:14.3f}" for p in PARTS))
+                  + "  ".join(f"{row[p + '_step_ms']:14.3f}" for p in (*PARTS, "other")))
         d = dense_vs_bare(DENSE, args.repeats, args.controller)
     print(f"\n{DENSE}: loop {d['loop_s']:.2f} s, bare SUMO {d['bare_sumo_s']:.2f} s for "
           f"{d['sim_s']:g} s simulated; realtime factor {d['realtime_factor']:.0f}; "

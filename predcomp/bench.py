@@ -36,8 +36,9 @@ REPO = Path(__file__).resolve().parents[1]
 #: Shipped free-flow scenarios the loop's real-time factor is taken on.
 FREE_FLOW = ("motorway_curve", "rural_sbend", "exit_loop_ramp", "paper_dlc_half_75kmh")
 DENSE = "traffic/motorway_dense"
-#: Parts of the loop's per-step cost split (metrics ``<part>_step_ms``).
-PARTS = ("sumo", "reference", "controller", "plant", "bookkeeping")
+#: Parts of the loop's per-step cost split (metrics ``<part>_step_ms``); the rest of a
+#: step (``other_step_ms``) is the session's tactics and interaction bookkeeping.
+PARTS = ("sumo", "observe", "push", "reference", "controller", "plant", "bookkeeping")
 #: State fields of `predcomp.mpc.VehicleState`, in order.
 FIELDS = ("x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps", "steer_rad")
 #: QP states (e_y, e_psi, vy, r, delta) in predcomp.mpc's full model (path frame, lag).
@@ -378,9 +379,11 @@ def free_flow_loop(names: tuple[str, ...] = FREE_FLOW, repeats: int = 3, control
         sc = shipped(name)
         runs = [run_scenario(sc, controller).metrics for _ in range(repeats)]
         best = max(runs, key=lambda m: m["loop_realtime_factor"])
+        loop_ms = 1e3 * sc.control_period_s / best["loop_realtime_factor"]  # a whole step
+        parts = {f"{p}_step_ms": best[f"{p}_step_ms"] for p in PARTS}
         rows.append({"scenario": name, "status": best["status"], "realtime_factor": best["realtime_factor"],
-                     "loop_realtime_factor": best["loop_realtime_factor"],
-                     **{f"{p}_step_ms": best[f"{p}_step_ms"] for p in PARTS}})
+                     "loop_realtime_factor": best["loop_realtime_factor"], "loop_step_ms": loop_ms,
+                     **parts, "other_step_ms": loop_ms - sum(parts.values())})
     return rows
 
 
@@ -749,9 +752,11 @@ def run_bench(settings: BenchSettings | None = None,
         ff = free_flow_loop(s.free_flow, s.cosim_repeats)
         rtf = [r["loop_realtime_factor"] for r in ff]
         out["realtime_factor_free_flow"] = float(statistics.median(rtf))
-        # a free-flow step's whole cost over what the ego itself needs (controller + plant)
+        # a free-flow step's whole cost (the loop's wall time per step, not a sum of the timed
+        # parts, which left out SUMO's moveToXY, the observation and the tactics) over what
+        # the ego itself needs (controller + plant)
         out["loop_overhead_ratio"] = float(statistics.median(
-            [sum(r[f"{p}_step_ms"] for p in PARTS) / (r["controller_step_ms"] + r["plant_step_ms"]) for r in ff]))
+            [r["loop_step_ms"] / (r["controller_step_ms"] + r["plant_step_ms"]) for r in ff]))
         details["free_flow"] = {"statistic": "median over scenarios of the best loop real-time factor",
                                 "min": float(min(rtf)), "scenarios": ff}
 

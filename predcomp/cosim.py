@@ -35,6 +35,7 @@ from predcomp.metrics import interaction_metrics, tracking_metrics
 from predcomp.mpc import VehicleState, lateral_prediction_error_m, prediction_error
 from predcomp.reference import OffsetSum
 from predcomp.road import edge_info, is_junction_gap, lane_centre_path, read_net
+from predcomp.scalar import index_at, interp_at
 from predcomp.scenario import Scenario
 from predcomp.tactics import (
     DEFAULT_DECEL_MPS2,
@@ -49,6 +50,7 @@ from predcomp.tactics import (
     room_ahead_m,
     safe_following_speed_mps,
     lane_entries_m,
+    lane_entries_now_m,
 )
 from predcomp.vehicles import VehicleParams, bicycle_params
 
@@ -411,7 +413,7 @@ class EgoDriver:
             err, err_lat = np.full(5, nan), nan
         x_station = (self.course.base_s(self.s_m) - self.course.maneuver_start_base_s_m
                      if self.course.maneuver_start_base_s_m is not None else nan)
-        k = min(int(np.searchsorted(self.course.path.s_m, self.s_m)), len(self.course.path.s_m) - 1)
+        k = min(index_at(self.course.path.s_m, self.s_m), len(self.course.path.s_m) - 1)
         row = {
             "time_s": self.time_s, "s_m": self.s_m, "maneuver_x_m": x_station,
             "x_m": state.x_m, "y_m": state.y_m, "yaw_rad": state.yaw_rad,
@@ -460,13 +462,13 @@ class EgoDriver:
         """How far the footprint reaches beyond the drivable lanes, m (NaN: span unknown)."""
         course = self.course
         base = course.base_s(self.s_m)
-        lane_heading = float(np.interp(base, course.lane_path.s_m, course.lane_path.heading_rad))
+        lane_heading = interp_at(base, course.lane_path.s_m, course.lane_path.heading_rad)
         self.heading_to_lane_rad = (state.yaw_rad - lane_heading + math.pi) % (2.0 * math.pi) - math.pi
         if self.drivable is None:
             return math.nan
         # the CG's offset from the lane-centre path: the tracked path's own offset there
         # plus the CG's lateral error from the tracked path
-        offset = float(np.interp(self.s_m, course.path.s_m, course.path.offset_m)) + ref.lateral_error_m
+        offset = interp_at(self.s_m, course.path.s_m, course.path.offset_m) + ref.lateral_error_m
         v = self.vehicle
         return footprint_overhang_m(self.drivable, base, offset, self.heading_to_lane_rad, self.cg_to_front_bumper_m,
                                     v.length_m - self.cg_to_front_bumper_m, v.width_m)
@@ -488,10 +490,6 @@ class EgoDriver:
             return _state_of(r.state) if r.ok else None
 
         return StepContext(step_inputs(current, self._prev_row), true_next)
-
-
-#: The look-ahead of `EgoSession.following` without planned offsets: the current station, m.
-_AHEAD_NOW = np.zeros(1)
 
 
 def course_for(scenario: Scenario, vehicle: VehicleParams, route: tuple[str, ...] | None = None,
@@ -583,6 +581,7 @@ class EgoSession:
         self._behind_ids: list[frozenset[str]] = []
         self.counters = {"ego_collisions": 0, "teleports": 0, "sumo_collisions": 0}
         self.ego_s = 0.0  # wall time in plant + controller + course, s
+        self.push_s = 0.0  # wall time pushing the ego's pose into SUMO (moveToXY + setSpeed), s
         # (course, lane-end blends, manoeuvre + lane-change offsets) of the planned path
         self._offset: tuple[Course | None, OffsetSum, OffsetSum] = (None, OffsetSum(()), OffsetSum(()))
 
@@ -615,7 +614,9 @@ class EgoSession:
         stalled = self._stall(obs, row["vx_mps"])
         if stalled is not None:
             return stalled
+        t0 = time.perf_counter()
         sim.push_ego(*driver.front_bumper_pose())
+        self.push_s += time.perf_counter() - t0
         return None
 
     def _at_route_end(self, speed_mps: float) -> bool:
@@ -632,7 +633,7 @@ class EgoSession:
         driver = self.driver
         bumper_s_m = driver.course.base_s(driver.s_m) + driver.cg_to_front_bumper_m
         lane_path = driver.course.lane_path
-        i = min(int(np.searchsorted(lane_path.s_m, bumper_s_m)), len(lane_path.s_m) - 1)
+        i = min(index_at(lane_path.s_m, bumper_s_m), len(lane_path.s_m) - 1)
         return is_junction_gap(str(lane_path.edge_id[i]))
 
     def _stall(self, obs, speed_mps: float) -> Outcome | None:
@@ -736,7 +737,7 @@ class EgoSession:
             yield_left, yield_right = lane_entries_m(ahead, lat0 + blend - blend[0], width, half)
         else:  # lane keeping (the common case, on the hot path): no offset to evaluate, the
             # look-ahead is its first station (0 m) and the blend is the same (zero) path
-            left, right = lane_entries_m(_AHEAD_NOW, np.array([lat0]), width, half)
+            left, right = lane_entries_now_m(lat0, width, half)
             yield_left, yield_right = left, right
         follow = accel = math.inf
         evading = driver.evading(base)
@@ -854,7 +855,7 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     outcome = Outcome(COMPLETED, f"ran the full {scenario.duration_s:g} s")
     command: list[str] = []
     session: EgoSession | None = None
-    sumo_s = 0.0
+    sumo_s = observe_s = 0.0
     loop_s = math.nan  # wall time of the stepping loop alone (no start-up), s
     wall0 = time.perf_counter()
     sim = None
@@ -877,7 +878,9 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
         session = EgoSession(sim, driver, scenario.ego.take_over or EGO_ID, stall_time_s=stall_time_s)
         loop0 = time.perf_counter()
         for _ in range(scenario.steps):
+            t0 = time.perf_counter()
             obs = sim.ego_observation()
+            observe_s += time.perf_counter() - t0
             plan.on_step(sim, obs)
             ended = session.drive(obs)
             if ended is None:
@@ -922,6 +925,9 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
         # steps on which the compensation was faded (features outside the training envelope)
         "comp_gated_steps": int((trace["comp_gate"].to_numpy(dtype=float) < 1.0).sum()),
         "sumo_step_ms": 1e3 * sumo_s / steps,
+        # reading SUMO's view of the ego and pushing its pose back (SUMO's moveToXY mapping)
+        "observe_step_ms": 1e3 * observe_s / steps,
+        "push_step_ms": 1e3 * (session.push_s if session is not None else 0.0) / steps,
         "ego_step_ms": 1e3 * (session.ego_s if session is not None else 0.0) / steps,
         **{f"{part}_step_ms": 1e3 * cost / steps
            for part, cost in (driver.cost_s.items() if driver is not None else ())},
