@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from predcomp.road import ReferencePath
-from predcomp.scalar import index_at, interp_many
+from predcomp.scalar import index_at, interp_at
 
 
 #: The span on junctions, m: finite (np.interp between an infinite and a finite sample
@@ -118,16 +118,23 @@ def footprint_overhang_m(span: DrivableSpan, base_s_m: float, cg_offset_m: float
     kappa = float(span.curvature_1pm[i])
     c, s = math.cos(heading_to_path_rad), math.sin(heading_to_path_rad)
     hw = 0.5 * width_m
-    ds, lat = [], []
+    beyond_left, beyond_right = [], []
     for a in (cg_to_front_m, -cg_to_rear_m):
         for b in (hw, -hw):
             along = a * c - b * s
-            ds.append(base_s_m + along)
+            station = base_s_m + along
             # a point `along` ahead on the tangent lies kappa*along^2/2 right of a path
             # curving left (second-order arc)
-            lat.append(cg_offset_m + a * s + b * c - 0.5 * kappa * along * along)
-    st = np.asarray(ds)
-    lo = interp_many(st, span.s_m, span.right_m)
-    hi = interp_many(st, span.s_m, span.left_m)
-    la = np.asarray(lat)
-    return float(max(np.max(la - hi), np.max(lo - la)))
+            lat = cg_offset_m + a * s + b * c - 0.5 * kappa * along * along
+            beyond_left.append(lat - interp_at(station, span.s_m, span.left_m))
+            beyond_right.append(interp_at(station, span.s_m, span.right_m) - lat)
+    return float(max(_max_nan(beyond_left), _max_nan(beyond_right)))
+
+
+def _max_nan(values: list[float]) -> float:
+    """The largest value, NaN if any is NaN (as numpy.max; Python's max skips a NaN after the first)."""
+    out = values[0]
+    for v in values[1:]:
+        if v != v or v > out:
+            out = v
+    return out

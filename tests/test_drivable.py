@@ -56,3 +56,32 @@ def test_span_of_the_three_lane_motorway_from_its_lanes():
     assert span.left_m[normal] == pytest.approx(5.625, abs=1e-6)
     right0 = drivable_span(lane_centre_path(net, ["approach", "main", "exit"], 0), net)
     assert right0.right_m[normal].max() == pytest.approx(-1.875, abs=1e-6)
+
+
+def _overhang_numpy(span, base_s_m, cg_offset_m, heading_rad, front_m, rear_m, width_m):
+    """The overhang written with numpy arrays (the earlier implementation): the loop's
+    scalar version must give the same bits (the trace must not change with it)."""
+    i = min(int(np.searchsorted(span.s_m, base_s_m)), len(span.s_m) - 1)
+    kappa = float(span.curvature_1pm[i])
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    ds, lat = [], []
+    for a in (front_m, -rear_m):
+        for b in (0.5 * width_m, -0.5 * width_m):
+            along = a * c - b * s
+            ds.append(base_s_m + along)
+            lat.append(cg_offset_m + a * s + b * c - 0.5 * kappa * along * along)
+    lo = np.interp(np.asarray(ds), span.s_m, span.right_m)
+    hi = np.interp(np.asarray(ds), span.s_m, span.left_m)
+    la = np.asarray(lat)
+    return float(max(np.max(la - hi), np.max(lo - la)))
+
+
+def test_overhang_equals_its_numpy_formulation_bit_for_bit():
+    rng = np.random.default_rng(7)
+    s = np.linspace(0.0, 300.0, 601)
+    span = DrivableSpan(s, -4.0 + np.sin(s / 17.0), 5.0 + np.cos(s / 23.0), 0.01 * np.sin(s / 31.0))
+    for _ in range(2000):
+        args = (rng.uniform(-5.0, 305.0), rng.uniform(-6.0, 6.0), rng.uniform(-0.6, 0.6),
+                rng.uniform(2.0, 4.0), rng.uniform(0.8, 2.0), rng.uniform(1.5, 2.5))
+        assert footprint_overhang_m(span, *args) == _overhang_numpy(span, *args)
+    assert math.isnan(footprint_overhang_m(span, 50.0, math.nan, 0.0, 3.0, 1.5, 2.0))
