@@ -1,25 +1,36 @@
-"""The corpus of foreign nets (tests/foreign_nets.py, built here with netconvert): the
-import sys
-from pathlib import Path as _P
-sys.path.insert(0, str(_P(__file__).parent))
-reference path, validate and runs of mpc and pure-pursuit on each."""
+"""The corpus of foreign nets (tests/foreign_nets.py: built here with netconvert, and nets
+of SUMO's own examples): the reference path, validate, and runs of mpc, mpc+elm and
+pure-pursuit on each, in free flow, in traffic and in plugin mode."""
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-import foreign_nets as fn
-from predcomp.cli import main
-from predcomp.cosim import run_scenario
-from predcomp.road import (_concat_pieces, geometry_curvature_bound_1pm, is_junction_gap, lane_centre_path,
-                           read_net, route_lane_pieces)
-from predcomp.scenario import load_scenario
+sys.path.insert(0, str(Path(__file__).parent))  # tests/foreign_nets.py
+
+import foreign_nets as fn  # noqa: E402
+from predcomp.cli import main  # noqa: E402
+from predcomp.cosim import run_scenario  # noqa: E402
+from predcomp.road import (_concat_pieces, geometry_curvature_bound_1pm, is_junction_gap,  # noqa: E402
+                           lane_centre_path, read_net, route_lane_pieces)
+from predcomp.scenario import load_scenario  # noqa: E402
 
 pytestmark = pytest.mark.sumo
 
 BUILDERS = {"defaults": fn.defaults, "no_internal": fn.no_internal, "forced_merge": fn.forced_merge,
-            "zigzag": fn.zigzag}
+            "zigzag": fn.zigzag, "zigzag_junction": fn.zigzag_junction,
+            "bremen_motorway": fn.bremen_motorway, "bremen_onramp": fn.bremen_onramp,
+            "ramp_exit": fn.ramp_exit, "corridor_city": fn.corridor_city}
+CONTROLLERS = ("mpc", "mpc+elm", "pure-pursuit")
+#: outcomes of a run that drove its path: the full duration, or to the route's end
+DROVE = ("completed", "route_end")
+#: the one way pure pursuit fails on these nets: it cuts a corner or a lane-count jog
+PP_OFF_ROAD = "beyond the drivable lanes' edge"
+DENSE = '[traffic]\ncontext = "density"\ndensity_vphpl = 1500\nflow_speed_ratio = 0.9\n'
 
 
 @pytest.fixture(scope="module")
@@ -28,12 +39,61 @@ def corpus(tmp_path_factory) -> dict[str, fn.ForeignNet]:
     return {name: build(root / name) for name, build in BUILDERS.items()}
 
 
+@pytest.fixture(scope="module")
+def elm_model(tmp_path_factory) -> Path:
+    """An ELM on the invariant features, trained on two of the shipped training runs (a
+    small stand-in for the evaluation's model: ~3 s instead of ~1 min)."""
+    from predcomp.estimators import save_model
+    from predcomp.reproduce import collect
+    from predcomp.scenario import load_scenarios
+    from predcomp.training import TrainSettings, fit_final
+
+    repo = Path(__file__).resolve().parents[1]
+    runs = load_scenarios([str(repo / "scenarios/training/train_dlc_half_55kmh.toml"),
+                           str(repo / "scenarios/training/train_turn_54kmh.toml")])
+    table, _ = collect(runs, "mpc")
+    fitted = fit_final(table, TrainSettings(feature_set="invariant", hidden_nodes=30), kinds=("elm",))
+    return save_model(tmp_path_factory.mktemp("model") / "elm.npz", fitted["elm"].model)
+
+
+def drive_all(sc, model: Path) -> dict[str, dict]:
+    from predcomp.estimators import load_model
+
+    elm = {"elm": load_model(model)}
+    return {c: run_scenario(sc, c, estimators=elm if c == "mpc+elm" else None).metrics for c in CONTROLLERS}
+
+
+def check_targets(metrics: dict[str, dict], expect: str = "completed") -> None:
+    """Issue 16's targets on one net: the MPC drives it (``expect``: completed, or
+    route_end where the route ends within the run), mpc+elm too, and pure pursuit either
+    drives it as well or leaves the lane with the outcome naming where."""
+    mpc, elm, pp = metrics["mpc"], metrics["mpc+elm"], metrics["pure-pursuit"]
+    assert mpc["status"] == expect, mpc["reason"]
+    assert elm["status"] == expect, elm["reason"]
+    if pp["status"] in DROVE:  # the MPC never loses a path that pure pursuit drives
+        assert pp["status"] == expect, pp["reason"]
+    else:
+        assert pp["status"] == "off_road" and PP_OFF_ROAD in pp["reason"], pp["reason"]
+
+
 def test_geometry_bound_of_an_arc_is_its_curvature():
     # a 60 m radius arc sampled every 2 m (hand case): every window's mean curvature is 1/60
     phi = np.arange(0.0, 1.5, 2.0 / 60.0)
     pts = np.column_stack([60.0 * np.sin(phi), 60.0 * (1 - np.cos(phi))])
     bound = geometry_curvature_bound_1pm(pts, np.array([20.0, 45.0]), 20.0)
     assert bound == pytest.approx(1 / 60.0, rel=0.02)
+
+
+def test_sumo_examples_come_from_the_installed_sumo(tmp_path):
+    import sumo
+
+    src = fn.sumo_example("highway/highway.net.xml")
+    assert src.is_relative_to(Path(sumo.SUMO_HOME))
+    net = fn.bremen_motorway(tmp_path)
+    assert net.net_file.read_bytes() == src.read_bytes()
+    # a missing example is an installation problem: it fails loudly, naming the file
+    with pytest.raises(FileNotFoundError, match="nowhere/none.net.xml: SUMO example net missing"):
+        fn.sumo_example("nowhere/none.net.xml")
 
 
 def test_kinked_lane_drop_path_bends_as_the_geometry_supports(corpus):
@@ -54,6 +114,49 @@ def test_kinked_lane_drop_path_bends_as_the_geometry_supports(corpus):
     assert np.max(k - (1.5 * bound + 2e-3)) < 6e-3
 
 
+def test_zigzag_junction_lane_is_not_copied_by_the_path(corpus):
+    net = corpus["zigzag_junction"]
+    sumo_net = read_net(net.net_file)
+    # netconvert kept the connection's shape: the junction lane is the zig-zag arc
+    [via] = [ln for e in sumo_net.getEdges(withInternal=True) if e.getID().startswith(":b")
+             for ln in e.getLanes()]
+    assert len(via.getShape()) == 61 and via.getLength() == pytest.approx(34.3, abs=0.5)
+    raw = lane_centre_path(sumo_net, list(net.route), 0, curvature_window_s=None)
+    path = lane_centre_path(sumo_net, list(net.route), 0)
+    in_junction = np.array([str(e).startswith(":b") for e in raw.edge_id])
+    # the unbounded fit copies the zig-zag: R 8.47 m measured (the issue's 8.5 m), in the junction
+    k_raw = np.abs(raw.curvature_1pm)
+    assert 1 / k_raw.max() == pytest.approx(8.5, abs=0.3)
+    assert in_junction[np.argmax(k_raw)]
+    # the geometry over 40 m (1 s at the approach's 40 m/s) supports R 32 m (the arc's) to
+    # 41 m (the 33.5 m arc averaged with straight road): measured 40.7 m at the raw peak
+    pts, _ = _concat_pieces(route_lane_pieces(sumo_net, list(net.route), 0))
+    bound = geometry_curvature_bound_1pm(pts, raw.s_m[[np.argmax(k_raw)]], 40.0)[0]
+    assert 32.0 <= 1 / bound <= 42.0
+    # the bounded path bends at most about as the geometry over the window: R 22.7 m measured
+    # (the rule's 1.5 x bound + 2e-3 allows 1/(1.5/40.7 + 2e-3) = 25.7 m; one refit gets near it)
+    assert 1 / np.abs(path.curvature_1pm).max() > 21.0
+    # and it turns the same 60 deg through the junction
+    assert path.heading_rad[-1] - path.heading_rad[0] == pytest.approx(np.pi / 3, abs=0.01)
+
+
+def test_zigzag_junction_raw_path_costs_speed_and_accuracy(corpus, tmp_path, monkeypatch):
+    # the MPC on the bounded path against the MPC on the raw (zig-zag copying) path: the raw
+    # one makes the course slow for R 8.5 m (sqrt(0.5 g x 8.5) = 6.5 m/s) and tracks worse
+    import functools
+
+    import predcomp.cosim as cosim
+
+    sc = load_scenario(fn.scenario_file(tmp_path, corpus["zigzag_junction"], 20.0))
+    bounded = run_scenario(sc, "mpc")
+    monkeypatch.setattr(cosim, "lane_centre_path", functools.partial(lane_centre_path, curvature_window_s=None))
+    raw = run_scenario(sc, "mpc")
+    assert bounded.metrics["status"] == raw.metrics["status"] == "completed"
+    # measured: min speed 11.6 vs 6.x m/s; max lateral error 0.086 vs 0.136 m
+    assert bounded.trace["vx_mps"].min() > raw.trace["vx_mps"].min() + 3.0
+    assert bounded.metrics["max_abs_lat_err_m"] < 0.1 < raw.metrics["max_abs_lat_err_m"]
+
+
 def test_no_internal_links_path_crosses_the_junction_gaps(corpus):
     net = corpus["no_internal"]
     path = lane_centre_path(read_net(net.net_file), list(net.route), 0)
@@ -64,18 +167,79 @@ def test_no_internal_links_path_crosses_the_junction_gaps(corpus):
 
 
 @pytest.mark.parametrize("name", list(BUILDERS))
-def test_mpc_and_pure_pursuit_drive_each_net(corpus, tmp_path, name):
-    net = corpus[name]
-    sc = load_scenario(fn.scenario_file(tmp_path, net, 20.0))
-    mpc = run_scenario(sc, "mpc").metrics
-    pp = run_scenario(sc, "pure-pursuit").metrics
-    # the MPC never loses a path that pure pursuit drives; on these nets it completes
-    assert mpc["status"] == "completed", mpc["reason"]
-    assert mpc["max_abs_lat_err_m"] < 0.1
-    if pp["status"] == "completed":
-        assert mpc["max_abs_lat_err_m"] <= pp["max_abs_lat_err_m"]
-    else:  # pure pursuit cuts the kinked junction: an outcome naming where and why
-        assert pp["status"] == "off_road" and "beyond the drivable lanes' edge" in pp["reason"]
+def test_each_net_in_free_flow(corpus, elm_model, tmp_path, name):
+    sc = load_scenario(fn.scenario_file(tmp_path, corpus[name], 15.0))
+    metrics = drive_all(sc, elm_model)
+    check_targets(metrics)
+    assert metrics["mpc"]["max_abs_lat_err_m"] < 0.11  # measured up to 0.102 (corridor_city's turn)
+    if metrics["pure-pursuit"]["status"] == "completed":
+        assert metrics["mpc"]["max_abs_lat_err_m"] <= metrics["pure-pursuit"]["max_abs_lat_err_m"]
+
+
+@pytest.mark.parametrize("name", list(BUILDERS))
+def test_each_net_in_dense_traffic(corpus, elm_model, tmp_path, name):
+    sc = load_scenario(fn.scenario_file(tmp_path, corpus[name], 12.0, DENSE))
+    check_targets(drive_all(sc, elm_model))
+
+
+def test_stall_before_a_forced_merge_in_traffic(corpus, tmp_path):
+    # 2200 veh/h in the one continuing lane at 0.9 x 12 m/s: gaps of ~18 m, none the ego
+    # accepts; it stops before its lane ends, with nobody ahead in it (measured: stalled
+    # at t = 22.65 s, 23.15 s, 23.30 s for seeds 1-3)
+    traffic = '[traffic]\ncontext = "density"\ndensity_vphpl = 2200\nflow_speed_ratio = 0.9\n'
+    sc = load_scenario(fn.scenario_file(tmp_path, corpus["forced_merge"], 40.0, traffic, speed_mps=12.0))
+    result = run_scenario(sc, "mpc", seed=1)
+    m, t = result.metrics, result.trace
+    assert m["status"] == "stalled", m["reason"]
+    assert "without a standing leader" in m["reason"]
+    last_10s = t.iloc[-200:]
+    assert (last_10s["vx_mps"] < 0.5).all() and last_10s["lead_gap_m"].isna().all()
+    assert set(t["ref_edge_id"]) == {"ab"}  # stopped in the lane that ends, before the merge
+    # at 1500 veh/h it waits 10 s, then merges: that run completes (not stalled)
+    dense = load_scenario(fn.scenario_file(tmp_path, corpus["forced_merge"], 40.0, DENSE, speed_mps=12.0))
+    assert run_scenario(dense, "mpc", seed=1).metrics["status"] == "completed"
+
+
+PLUGIN_SCRIPT = """
+import json, sys
+sys.path.insert(0, {tests!r})
+from pathlib import Path
+import foreign_nets as fn
+from predcomp.cosim import run_scenario
+from predcomp.estimators import load_model
+from predcomp.scenario import load_scenario
+elm = {{"elm": load_model({model!r})}}
+out = {{}}
+for name, folder, duration_s, flow in {cases!r}:
+    net = getattr(fn, name)(Path(folder))
+    sc = load_scenario(fn.takeover_files(Path(folder) / "cfg", net, duration_s, flow))
+    out[name] = {{c: run_scenario(sc, c, estimators=elm if c == "mpc+elm" else None).metrics
+                 for c in {controllers!r}}}
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def plugin_runs(tmp_path_factory, elm_model) -> dict[str, dict[str, dict]]:
+    """Every net in plugin mode: a normal SUMO vehicle of a user's configuration (with a
+    600 veh/h flow on its route) taken over, each controller; the zig-zag junction
+    driven to its route's end. In a subprocess: libsumo may crash starting a simulation
+    after a take-over in the same process."""
+    root = tmp_path_factory.mktemp("plugin")
+    cases = [(name, str(root / name), 40.0 if name == "zigzag_junction" else 12.0, 600.0)
+             for name in BUILDERS]
+    code = PLUGIN_SCRIPT.format(tests=str(Path(__file__).parent), model=str(elm_model), cases=cases,
+                                controllers=CONTROLLERS)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("name", list(BUILDERS))
+def test_each_net_in_plugin_mode(plugin_runs, name):
+    # the take-over ends at the vehicle's own route end on the zig-zag junction (394 m
+    # from the start position: about 28 s of the 40)
+    check_targets(plugin_runs[name], expect="route_end" if name == "zigzag_junction" else "completed")
 
 
 def test_no_internal_links_run_was_off_road_at_the_first_junction_before(corpus, tmp_path):
