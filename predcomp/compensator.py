@@ -13,7 +13,12 @@ predictive error (``e = actual - predicted``, left positive) acts on the loop:
   the error;
 * gating: the estimate is faded out when the features leave the training
   envelope (`gate_weight`), instead of trusting an extrapolation, and when the
-  tyres leave the range in which the linear correction is valid (`SlipGate`).
+  tyres leave the range in which the linear correction is valid (`SlipGate`);
+* a noise floor: the part of each estimate below the estimator's own held-out RMS
+  residual is not acted on (`shrink_estimate`, a soft threshold). Inside the envelope
+  on roads where the MPC already tracks to a few mm, the true one-step error was
+  0.01-0.09 mm RMS and the estimate 0.05-0.57 mm (the evaluation's model's residual
+  on its validation folds: 0.20 mm), so the feedforward steered on noise (issue 16).
 
 What ``e`` is (`predcomp.controllers.model_one_step`). The error the estimator
 learns and the compensator cancels is ``actual - exact one-step solution of the
@@ -188,6 +193,30 @@ def gate_weight(excess_std: float, width_std: float = GATE_WIDTH_STD) -> float:
     if not math.isfinite(excess_std):
         return 0.0
     return min(1.0, max(0.0, 1.0 - excess_std / width_std))
+
+
+#: Multiple of the estimator's held-out RMS residual below which an estimate is not acted
+#: on (`shrink_estimate`); 0 turns the floor off.
+ESTIMATE_FLOOR_SCALE = 1.0
+
+
+def shrink_estimate(e_hat: dict[str, float], heldout_rmse: dict[str, float] | None,
+                    scale: float = ESTIMATE_FLOOR_SCALE) -> dict[str, float]:
+    """Soft threshold of each estimated error component at ``scale`` times the estimator's
+    held-out RMS residual of that component (raw units): ``sign(e) max(|e| - floor, 0)``.
+
+    An estimate within the estimator's own noise carries no information about the error
+    (Donoho & Johnstone 1994: soft thresholding at the noise level); above it, the
+    estimate acts less the floor. Components without a recorded residual (models fitted
+    before it was stored, BP) pass unchanged.
+    """
+    if not heldout_rmse or scale <= 0.0:
+        return e_hat
+    out = {}
+    for name, value in e_hat.items():
+        floor = scale * heldout_rmse.get(name, 0.0)
+        out[name] = math.copysign(max(abs(value) - floor, 0.0), value) if floor > 0.0 else value
+    return out
 
 
 # Compensator defaults, chosen with the oracle on the training and validation manoeuvres

@@ -296,7 +296,7 @@ class CompensatedStack:
 
     def _estimate(self) -> tuple[dict[str, float], float]:
         """(e_hat by target name, gate weight) from this step's features."""
-        from predcomp.compensator import gate_weight
+        from predcomp.compensator import gate_weight, shrink_estimate
         from predcomp.features import feature_matrix
 
         est = self.estimator
@@ -306,7 +306,9 @@ class CompensatedStack:
         if not np.all(np.isfinite(x)):
             return {}, 0.0
         y, excess = est.predict_one(x)
-        return dict(zip(est.target_names, y.tolist())), gate_weight(excess)
+        e_hat = shrink_estimate(dict(zip(est.target_names, y.tolist())), est.meta.get("heldout_rmse"),
+                                self.spec.estimate_floor_scale)
+        return e_hat, gate_weight(excess)
 
     def _slip_weight(self, state: VehicleState) -> float:
         from predcomp.compensator import slip_utilisation

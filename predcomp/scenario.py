@@ -121,6 +121,7 @@ class CompensatorSpec:
     kp_scale: float = 1.0  # multiplies the model-derived gain (kp None)
     gate_onset: float | None = None  # feedforward slip gate onset (None: compensator.FEEDFORWARD_GATE)
     injection_gate_onset: float | None = None  # injection slip gate onset (None: compensator.INJECTION_GATE)
+    estimate_floor_scale: float = 1.0  # x the estimator's held-out residual not acted on (compensator.shrink_estimate)
 
 
 @dataclass(frozen=True)
@@ -353,7 +354,7 @@ def _read_estimator(t: Table, source: Path) -> EstimatorSpec:
 
 
 def _read_compensator(t: Table) -> CompensatorSpec:
-    from predcomp.compensator import DEFAULT_INJECTION_GAIN, DEFAULT_LIMIT_RAD
+    from predcomp.compensator import DEFAULT_INJECTION_GAIN, DEFAULT_LIMIT_RAD, ESTIMATE_FLOOR_SCALE
 
     spec = CompensatorSpec(
         kind=t.choice("kind", COMPENSATORS, "p"),
@@ -365,6 +366,7 @@ def _read_compensator(t: Table) -> CompensatorSpec:
         kp_scale=t.number("kp_scale", 1.0, ge=-5.0, le=5.0),
         gate_onset=t.number("gate_onset", None, ge=0.0, le=3.0, optional=True),
         injection_gate_onset=t.number("injection_gate_onset", None, ge=0.0, le=3.0, optional=True),
+        estimate_floor_scale=t.number("estimate_floor_scale", ESTIMATE_FLOOR_SCALE, ge=0.0, le=10.0),
     )
     t.finish()
     return spec

@@ -191,6 +191,27 @@ def _select_elm(z: np.ndarray, t: np.ndarray, folds, settings: TrainSettings) ->
     return c, h_nodes
 
 
+def _heldout_rmse(kind: str, z: np.ndarray, t: np.ndarray, folds, settings: TrainSettings,
+                  choices: dict) -> np.ndarray:
+    """Per target: the RMS residual on the validation folds at the chosen hyper-parameters,
+    in standardised target units (each fold fitted without its rows, as in the selection)."""
+    sq = np.zeros(t.shape[1])
+    n = 0
+    for fold, (tr, va) in enumerate(folds):
+        if kind == "elm":
+            h_nodes = choices["hidden_nodes"]
+            rng = np.random.default_rng([settings.seed, h_nodes, fold])
+            w, b = rng.uniform(-1, 1, (h_nodes, z.shape[1])), rng.uniform(-1, 1, h_nodes)
+            mean = t[tr].mean(axis=0)
+            [beta] = ridge_path(hidden_output(z[tr], w, b), t[tr] - mean, (choices["c"],))
+            pred = hidden_output(z[va], w, b) @ beta + mean
+        else:
+            pred = fit_linear(z[tr], t[tr], choices["alpha"]).predict(z[va])
+        sq += np.sum((t[va] - pred) ** 2, axis=0)
+        n += len(va)
+    return np.sqrt(sq / max(n, 1))
+
+
 def _select_alpha(z: np.ndarray, t: np.ndarray, folds, settings: TrainSettings) -> float:
     scores = {a: np.mean([_val_score(t[va], fit_linear(z[tr], t[tr], a).predict(z[va]))
                           for tr, va in folds]) for a in settings.alpha_grid}
@@ -245,6 +266,11 @@ def fit_kind(kind: str, x: np.ndarray, y: np.ndarray, runs: np.ndarray | None, s
     else:
         raise UsageError(f"unknown estimator kind '{kind}'; choose one of {', '.join(KINDS)}")
     meta.update(choices, train_s=train_s)
+    if kind in ("elm", "linear"):
+        # the estimate's own noise on runs it was not fitted on, raw units: the compensator
+        # does not act on the part of an estimate below it (compensator.shrink_estimate)
+        rmse = _heldout_rmse(kind, z, t, folds, settings, choices) * ys.scale
+        meta["heldout_rmse"] = {n: float(v) for n, v in zip(target_names, rmse)}
     model = make_model(kind, settings.feature_set, feature_names_, target_names, xs, ys, reg, x, meta)
     return Fitted(model, train_s, choices)
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from predcomp.bicycle import BicycleParams
-from predcomp.compensator import (FeedforwardCompensator, FeedforwardSettings, gate_weight,
+from predcomp.compensator import (FeedforwardCompensator, FeedforwardSettings, gate_weight, shrink_estimate,
                                   injection, lateral_accel_gain, model_gain)
 from predcomp.cosim import TIMING_COLUMNS, make_driver
 from predcomp.elm import Standardiser
@@ -323,3 +323,28 @@ def test_residual_stack_injects_and_never_adds_to_the_command():
     with pytest.raises(UsageError, match="needs a trained elm-residual model"):
         make_controller("mpc+elm-residual", model, sc.mismatch, sc.mpc,
                         estimators={"elm": constant_model(0.0, "paper")})
+
+
+def test_shrink_estimate_is_a_soft_threshold_at_the_heldout_residual():
+    floors = {"pred_err_lat_m": 4e-4, "pred_err_yaw_rad": 0.0}
+    e = {"pred_err_lat_m": -1e-3, "pred_err_yaw_rad": 2e-5, "pred_err_vy_mps": 0.01}
+    out = shrink_estimate(e, floors)
+    assert out["pred_err_lat_m"] == pytest.approx(-6e-4)  # |e| - floor, sign kept
+    assert out["pred_err_yaw_rad"] == 2e-5 and out["pred_err_vy_mps"] == 0.01  # no floor: unchanged
+    assert shrink_estimate({"pred_err_lat_m": 3e-4}, floors)["pred_err_lat_m"] == 0.0  # within the noise
+    assert shrink_estimate({"pred_err_lat_m": 1e-3}, floors, scale=2.0)["pred_err_lat_m"] == pytest.approx(2e-4)
+    assert shrink_estimate(e, None) is e and shrink_estimate(e, floors, scale=0.0) is e
+
+
+def test_an_estimate_within_the_estimators_noise_does_not_steer():
+    sc = load_scenario(HALF)
+    quiet = dataclasses.replace(constant_model(0.01), meta={"heldout_rmse": {"pred_err_lat_m": 0.02}})
+    df, _ = drive(sc, "mpc+elm", steps=40, estimators={"elm": quiet})
+    assert (df["pred_err_hat_m"] == 0.0).all() and (df["steer_comp_rad"] == 0.0).all()
+    # a floor of 4 mm leaves 6 mm of the 10 mm estimate; the floor is off at scale 0
+    partial = dataclasses.replace(constant_model(0.01), meta={"heldout_rmse": {"pred_err_lat_m": 0.004}})
+    df, _ = drive(sc, "mpc+elm", steps=5, estimators={"elm": partial})
+    assert df["pred_err_hat_m"].to_numpy() == pytest.approx(0.006)
+    off = dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, estimate_floor_scale=0.0))
+    df, _ = drive(off, "mpc+elm", steps=5, estimators={"elm": partial})
+    assert df["pred_err_hat_m"].to_numpy() == pytest.approx(0.01)

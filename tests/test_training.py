@@ -1,5 +1,7 @@
 """Training: splits, selection on validation only, comparison table, feature shift per run, CLI."""
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -129,3 +131,18 @@ def test_cli_train_bad_input_exits_2(tmp_path, capsys):
     bad.write_text("a,b\n1,2\n")
     assert main(["train", str(bad), "--out", str(tmp_path / "m.npz")]) == 2
     assert "lacks column" in capsys.readouterr().err
+
+
+def test_heldout_residual_is_the_noise_the_fit_cannot_explain():
+    # a linear target plus white noise of 0.2 mm std: the fit's residual on the folds it
+    # did not see is at least the noise (hand value 0.2 mm) plus what fitting 3 folds of
+    # whole runs with 20+ inputs adds out of sample (measured 0.225 mm for the ridge fit)
+    df = synthetic_table(n_runs=5)
+    rng = np.random.default_rng(4)
+    df["pred_err_lat_m"] = 1e-3 * df["vy_mps"] + rng.normal(0.0, 2e-4, len(df))
+    linear = fit_final(df, FAST, kinds=("linear",))["linear"].model
+    assert 2e-4 <= linear.meta["heldout_rmse"]["pred_err_lat_m"] < 2.5e-4
+    elm = fit_final(df, FAST, kinds=("elm",))["elm"].model
+    rmse = elm.meta["heldout_rmse"]
+    assert set(rmse) == set(TARGETS) and all(math.isfinite(v) and v >= 0 for v in rmse.values())
+    assert 2e-4 <= rmse["pred_err_lat_m"] < 3e-4  # the ELM cannot beat the noise either (measured 0.211 mm)
