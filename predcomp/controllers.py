@@ -296,7 +296,7 @@ class CompensatedStack:
 
     def _estimate(self) -> tuple[dict[str, float], float]:
         """(e_hat by target name, gate weight) from this step's features."""
-        from predcomp.compensator import gate_weight, shrink_estimate
+        from predcomp.compensator import gate_weight
         from predcomp.features import feature_matrix
 
         est = self.estimator
@@ -306,9 +306,7 @@ class CompensatedStack:
         if not np.all(np.isfinite(x)):
             return {}, 0.0
         y, excess = est.predict_one(x)
-        e_hat = shrink_estimate(dict(zip(est.target_names, y.tolist())), est.meta.get("heldout_rmse"),
-                                self.spec.estimate_floor_scale)
-        return e_hat, gate_weight(excess)
+        return dict(zip(est.target_names, y.tolist())), gate_weight(excess)
 
     def _slip_weight(self, state: VehicleState) -> float:
         from predcomp.compensator import slip_utilisation
@@ -318,13 +316,17 @@ class CompensatedStack:
         return self.slip_gate.weight(rho)
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
-        from predcomp.compensator import injection, model_gain
+        from predcomp.compensator import injection, model_gain, shrink_estimate
 
         t0 = time.perf_counter()
         if self.estimator is not None:
             e_hat, weight = self._estimate()
+            # what acts is the estimate above the estimator's own noise; the trace keeps e_hat
+            acting = shrink_estimate(e_hat, self.estimator.meta.get("heldout_rmse"),
+                                     self.spec.estimate_floor_scale)
         else:
             e_hat, weight = {}, 1.0
+            acting = e_hat
         if weight < 1.0:
             self.gated_steps += 1
         slip_w = self._slip_weight(state)
@@ -335,16 +337,16 @@ class CompensatedStack:
         if self.mode == "injection":
             if self.estimator is None:  # oracle: the true error with the input held from the last step
                 u_held = self.mpc.previous_input_rad
-                e_hat = self._true_error(state.steer_rad if u_held is None else u_held, state, ref)
-            r = self.mpc.step(state, ref, injection({k: weight * v for k, v in e_hat.items()},
+                e_hat = acting = self._true_error(state.steer_rad if u_held is None else u_held, state, ref)
+            r = self.mpc.step(state, ref, injection({k: weight * v for k, v in acting.items()},
                                                     self.spec.injection_gain))
         else:
             r = self.mpc.step(state, ref)
             if self.estimator is None:  # oracle: the true error of the step about to happen
-                e_hat = self._true_error(r.steer_rad, state, ref)
+                e_hat = acting = self._true_error(r.steer_rad, state, ref)
             kp = self.spec.kp if self.spec.kp is not None else self.spec.kp_scale * model_gain(
                 self.mpc.params, state.vx_mps, self.mpc.config.dt_s)
-            e_lat = weight * e_hat.get("pred_err_lat_m", 0.0)
+            e_lat = weight * acting.get("pred_err_lat_m", 0.0)
             if kp != 0.0 or self.spec.kind == "pid":
                 u_c = self.feedforward.step(e_lat, kp)
         predicted = _reported_prediction(self.mpc, state, ref, r, self.error_reference)

@@ -340,11 +340,15 @@ def test_an_estimate_within_the_estimators_noise_does_not_steer():
     sc = load_scenario(HALF)
     quiet = dataclasses.replace(constant_model(0.01), meta={"heldout_rmse": {"pred_err_lat_m": 0.02}})
     df, _ = drive(sc, "mpc+elm", steps=40, estimators={"elm": quiet})
-    assert (df["pred_err_hat_m"] == 0.0).all() and (df["steer_comp_rad"] == 0.0).all()
-    # a floor of 4 mm leaves 6 mm of the 10 mm estimate; the floor is off at scale 0
+    assert (df["steer_comp_rad"] == 0.0).all()
+    assert (df["pred_err_hat_m"] == 0.01).all()  # the trace keeps the estimator's own estimate
+    # a floor of 4 mm: the 10 mm estimate acts as 6 mm would without a floor; scale 0: as 10 mm
     partial = dataclasses.replace(constant_model(0.01), meta={"heldout_rmse": {"pred_err_lat_m": 0.004}})
-    df, _ = drive(sc, "mpc+elm", steps=5, estimators={"elm": partial})
-    assert df["pred_err_hat_m"].to_numpy() == pytest.approx(0.006)
+    df, _ = drive(sc, "mpc+elm", steps=30, estimators={"elm": partial})
+    six, _ = drive(sc, "mpc+elm", steps=30, estimators={"elm": constant_model(0.006)})
+    assert np.abs(df["steer_comp_rad"]).max() > 0
+    assert np.array_equal(df["steer_comp_rad"], six["steer_comp_rad"])
     off = dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, estimate_floor_scale=0.0))
-    df, _ = drive(off, "mpc+elm", steps=5, estimators={"elm": partial})
-    assert df["pred_err_hat_m"].to_numpy() == pytest.approx(0.01)
+    df, _ = drive(off, "mpc+elm", steps=30, estimators={"elm": partial})
+    ten, _ = drive(sc, "mpc+elm", steps=30, estimators={"elm": constant_model(0.01)})
+    assert np.array_equal(df["steer_comp_rad"], ten["steer_comp_rad"])
