@@ -13,9 +13,12 @@ The model is the one the default evaluation ships (``predcomp collect scenarios/
 ``predcomp train --features invariant``), trained into ``OUT/elm.npz`` unless ``--model``
 names one.
 
+``--floor-scale 1`` runs mpc+elm with the compensator's noise floor on
+(``compensator.estimate_floor_scale``; off by default).
+
 Usage::
 
-    OMP_NUM_THREADS=1 python benchmarks/foreign_routes.py --out /tmp/foreign [--model elm.npz]
+    OMP_NUM_THREADS=1 python benchmarks/foreign_routes.py --out /tmp/foreign [--model elm.npz] [--floor-scale 1]
 """
 
 from __future__ import annotations
@@ -62,7 +65,9 @@ def envelope_excess(model, trace) -> tuple[np.ndarray, np.ndarray]:
     return np.maximum(np.maximum(z - model.envelope_hi, model.envelope_lo - z), 0.0), x
 
 
-def run_route(fnet, folder: Path, model) -> list[dict]:
+def run_route(fnet, folder: Path, model, floor_scale: float) -> list[dict]:
+    import dataclasses
+
     import foreign_nets as fn
 
     from predcomp.cosim import run_scenario
@@ -80,6 +85,8 @@ def run_route(fnet, folder: Path, model) -> list[dict]:
                 rows.append({**row, "skipped": str(exc)})
                 continue
             base = run_scenario(sc, "mpc").metrics
+            sc = dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator,
+                                                                         estimate_floor_scale=floor_scale))
             comp = run_scenario(sc, "mpc+elm", estimators={"elm": model})
             m = comp.metrics
             excess, _ = envelope_excess(model, comp.trace)
@@ -142,6 +149,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help="output folder (the corpus and model go here)")
     ap.add_argument("--model", type=Path, help="ELM model file (default: train the shipped one into OUT)")
     ap.add_argument("--routes", help="comma-separated corpus routes (default: all)")
+    ap.add_argument("--floor-scale", type=float, default=0.0,
+                    help="compensator.estimate_floor_scale of mpc+elm (default 0: the shipped default, off)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     import foreign_nets as fn
@@ -158,7 +167,7 @@ def main() -> None:
     rows: list[dict] = []
     for name in names:
         fnet = builders[name](args.out / "corpus" / name)
-        for r in run_route(fnet, args.out / "corpus" / name, model):
+        for r in run_route(fnet, args.out / "corpus" / name, model, args.floor_scale):
             rows.append(r)
             if "skipped" in r:
                 print(f"{name:16s} v={r['speed_mps']:5.2f} start={r['start_pos_m']:5.0f}  skipped: {r['skipped'][-90:]}")
@@ -167,6 +176,7 @@ def main() -> None:
                   f"  elm {r['rms_elm_m']:.4f} m  {r['change_pct']:+7.1f} %  gated {r['gated_share']:.2f}"
                   f"  {r['status_mpc']}/{r['status_elm']}  out: {r['excess_max_std']}", flush=True)
     summary = summarise(rows)
+    summary["estimate_floor_scale"] = args.floor_scale
     (args.out / "foreign_routes.json").write_text(json.dumps({"summary": summary, "runs": rows,
                                                              "model": str(args.model or args.out / "elm.npz"),
                                                              "model_meta": model.meta}, indent=1, default=str))

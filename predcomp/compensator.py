@@ -14,8 +14,8 @@ predictive error (``e = actual - predicted``, left positive) acts on the loop:
 * gating: the estimate is faded out when the features leave the training
   envelope (`gate_weight`), instead of trusting an extrapolation, and when the
   tyres leave the range in which the linear correction is valid (`SlipGate`);
-* a noise floor: the part of each estimate below the estimator's own held-out RMS
-  residual is not acted on (`shrink_estimate`, a soft threshold). Inside the envelope
+* a noise floor (opt-in, `ESTIMATE_FLOOR_SCALE`): the part of each estimate below the
+  estimator's own held-out RMS residual is not acted on (`shrink_estimate`, a soft threshold). Inside the envelope
   on roads where the MPC already tracks to a few mm, the true one-step error was
   0.01-0.09 mm RMS and the estimate 0.05-0.57 mm (the evaluation's model's residual
   on its validation folds: 0.20 mm), so the feedforward steered on noise (issue 16).
@@ -196,12 +196,15 @@ def gate_weight(excess_std: float, width_std: float = GATE_WIDTH_STD) -> float:
 
 
 #: Multiple of the estimator's held-out RMS residual below which an estimate is not acted
-#: on (`shrink_estimate`); 0 turns the floor off.
-ESTIMATE_FLOOR_SCALE = 1.0
+#: on (`shrink_estimate`); 0 (the default) turns the floor off. At 1 it met issue 16's
+#: foreign-route target (median +1.8 % instead of +3.8 %) but cost part of the gain on the
+#: shipped roads (reproduce: constant radius -78 % -> -58 % RMS, the paper DLC's mpc+elm
+#: -20 % -> -18 %), so it is opt-in until that trade is decided.
+ESTIMATE_FLOOR_SCALE = 0.0
 
 
 def shrink_estimate(e_hat: dict[str, float], heldout_rmse: dict[str, float] | None,
-                    scale: float = ESTIMATE_FLOOR_SCALE) -> dict[str, float]:
+                    scale: float = 1.0) -> dict[str, float]:
     """Soft threshold of each estimated error component at ``scale`` times the estimator's
     held-out RMS residual of that component (raw units): ``sign(e) max(|e| - floor, 0)``.
 

@@ -121,7 +121,7 @@ class CompensatorSpec:
     kp_scale: float = 1.0  # multiplies the model-derived gain (kp None)
     gate_onset: float | None = None  # feedforward slip gate onset (None: compensator.FEEDFORWARD_GATE)
     injection_gate_onset: float | None = None  # injection slip gate onset (None: compensator.INJECTION_GATE)
-    estimate_floor_scale: float = 1.0  # x the estimator's held-out residual not acted on (compensator.shrink_estimate)
+    estimate_floor_scale: float = 0.0  # x the estimator's held-out residual not acted on (compensator.shrink_estimate)
 
 
 @dataclass(frozen=True)

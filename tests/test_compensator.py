@@ -338,6 +338,8 @@ def test_shrink_estimate_is_a_soft_threshold_at_the_heldout_residual():
 
 def test_an_estimate_within_the_estimators_noise_does_not_steer():
     sc = load_scenario(HALF)
+    assert sc.compensator.estimate_floor_scale == 0.0  # opt-in
+    sc = dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, estimate_floor_scale=1.0))
     quiet = dataclasses.replace(constant_model(0.01), meta={"heldout_rmse": {"pred_err_lat_m": 0.02}})
     df, _ = drive(sc, "mpc+elm", steps=40, estimators={"elm": quiet})
     assert (df["steer_comp_rad"] == 0.0).all()

@@ -130,18 +130,19 @@ def test_cli_collect_train_run_with_model(folders, tmp_path, capsys):
                  "--out", str(out)]) == 0
     trace = pd.read_csv(out / "trace.csv")
     assert trace["pred_err_hat_m"].notna().all() and (trace["pred_err_hat_m"] != 0).all()
+    assert (trace["steer_comp_rad"] != 0).any()
     # two runs: each validation fold's fit never saw the other manoeuvre, so the model's
     # held-out residual (its noise floor) is larger than its estimates here (measured 0.80
-    # mm against at most 0.66 mm) and the compensation does not act; without the floor it does
+    # mm against at most 0.66 mm): with the floor on, the compensation does not act
     from predcomp.estimators import load_model
 
     floor = load_model(model).meta["heldout_rmse"]["pred_err_lat_m"]
-    assert trace["pred_err_hat_m"].abs().max() < floor and (trace["steer_comp_rad"] == 0).all()
-    no_floor = scenario(tmp_path, "test_half_no_floor", 20.8333, 8.0, 0.5,
-                        "[compensator]\nestimate_floor_scale = 0.0\n")
-    assert main(["run", str(no_floor), "--controller", "mpc+elm", "--model", str(model),
-                 "--out", str(tmp_path / "run0")]) == 0
-    assert (pd.read_csv(tmp_path / "run0" / "trace.csv")["steer_comp_rad"] != 0).any()
+    assert trace["pred_err_hat_m"].abs().max() < floor
+    floored = scenario(tmp_path, "test_half_floor", 20.8333, 8.0, 0.5,
+                       "[compensator]\nestimate_floor_scale = 1.0\n")
+    assert main(["run", str(floored), "--controller", "mpc+elm", "--model", str(model),
+                 "--out", str(tmp_path / "run1")]) == 0
+    assert (pd.read_csv(tmp_path / "run1" / "trace.csv")["steer_comp_rad"] == 0).all()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["controller"] == "mpc+elm" and "comp_gated_steps" in metrics
 
