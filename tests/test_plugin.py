@@ -1,10 +1,11 @@
 """Plugin mode: predcomp takes over a vehicle of a SUMO configuration it did not create."""
 
+import json
 import re
 import subprocess
+import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from predcomp.cli import main
@@ -78,64 +79,70 @@ def test_run_takes_over_a_foreign_vehicle(foreign):
     assert m["ego_collisions"] == 0
 
 
+# Each user loop runs in a fresh process: with libsumo 1.28, a simulation started by the
+# user's own libsumo.start after one with a TakeOver crashed (segfault or "This is not a
+# string vector-option") in about one process in four of eight such simulations
+# (benchmarks/libsumo_restart.py); predcomp's own runs in one process are not affected.
+USER_LOOP = """
+import json, sys
+import libsumo
+from pathlib import Path
+from predcomp.plugin import TakeOver
+from predcomp.sumo_bridge import sumo_binary
+
+foreign, vehicle_id, max_steps, stop_on_outcome = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), sys.argv[4] == "1"
+libsumo.start([str(sumo_binary()), "-c", str(foreign / "foreign.sumocfg"), "--seed", "3",
+               "--lateral-resolution", "0.5", "--no-step-log", "true"])
+try:
+    ego = TakeOver(libsumo, vehicle_id, foreign / "takeover.toml")
+    for _ in range(max_steps):
+        if stop_on_outcome and (libsumo.simulation.getMinExpectedNumber() == 0 or ego.outcome):
+            break
+        libsumo.simulationStep()
+        ego.step()
+    trace = ego.trace()
+    out = {"status": ego.outcome.status if ego.outcome else None,
+           "reason": ego.outcome.reason if ego.outcome else None,
+           "rows": len(trace), "columns": list(trace.columns),
+           "last_time_s": float(trace["time_s"].iloc[-1]) if len(trace) else None,
+           "max_abs_lat_err_m": float(trace["lat_err_m"].abs().max()) if len(trace) else None,
+           "sumo_time_s": libsumo.simulation.getTime(), "vehicles": libsumo.vehicle.getIDCount()}
+finally:
+    libsumo.close()
+print(json.dumps(out))
+"""
+
+
+def user_loop(foreign: Path, vehicle_id: str, max_steps: int = 2000, stop_on_outcome: bool = True) -> dict:
+    """The README's loop around a TakeOver of ``vehicle_id``, in a fresh process: what the
+    TakeOver ended with, its trace's size and clock, SUMO's time and vehicle count at the end."""
+    proc = subprocess.run([sys.executable, "-c", USER_LOOP, str(foreign), vehicle_id, str(max_steps),
+                           "1" if stop_on_outcome else "0"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def test_take_over_inside_a_user_loop(foreign):
-    import libsumo
-
-    from predcomp.plugin import TakeOver
-    from predcomp.sumo_bridge import sumo_binary
-
-    libsumo.start([str(sumo_binary()), "-c", str(foreign / "foreign.sumocfg"), "--seed", "3",
-                   "--lateral-resolution", "0.5", "--no-step-log", "true"])
-    try:
-        ego = TakeOver(libsumo, "veh0", foreign / "takeover.toml")
-        for _ in range(400):
-            libsumo.simulationStep()
-            ego.step()
-        trace = ego.trace()
-        others = libsumo.vehicle.getIDCount()
-    finally:
-        libsumo.close()
-    assert ego.outcome is None
-    assert len(trace) > 300  # taken over once it departed at t = 3 s
-    assert np.abs(trace["lat_err_m"]).max() < 0.3
-    assert others > 1  # the user's own traffic kept running
-
-
-
-def user_loop(foreign, vehicle_id: str, max_steps: int = 2000):
-    """The README's loop around a TakeOver of ``vehicle_id``: (TakeOver, trace, SUMO time at the end, s)."""
-    import libsumo
-
-    from predcomp.plugin import TakeOver
-    from predcomp.sumo_bridge import sumo_binary
-
-    libsumo.start([str(sumo_binary()), "-c", str(foreign / "foreign.sumocfg"), "--seed", "3",
-                   "--lateral-resolution", "0.5", "--no-step-log", "true"])
-    try:
-        ego = TakeOver(libsumo, vehicle_id, foreign / "takeover.toml")
-        for _ in range(max_steps):
-            if libsumo.simulation.getMinExpectedNumber() == 0 or ego.outcome:
-                break
-            libsumo.simulationStep()
-            ego.step()
-        return ego, ego.trace(), libsumo.simulation.getTime()
-    finally:
-        libsumo.close()
+    run = user_loop(foreign, "veh0", max_steps=400, stop_on_outcome=False)
+    assert run["status"] is None
+    assert run["rows"] > 300  # taken over once it departed at t = 3 s
+    assert run["max_abs_lat_err_m"] < 0.3
+    assert run["vehicles"] > 1  # the user's own traffic kept running
 
 
 def test_take_over_to_the_route_end_on_the_trace_clock(foreign):
-    ego, trace, sumo_time_s = user_loop(foreign, "veh0")
+    run = user_loop(foreign, "veh0")
     # the 1.3 km route at 25 m/s ends after about 52 s: SUMO's end of the last lane is route_end
-    assert ego.outcome.status == "route_end", ego.outcome
-    t_reason = float(re.search(r"t = ([0-9.]+) s", ego.outcome.reason).group(1))
+    assert run["status"] == "route_end", run["reason"]
+    t_reason = float(re.search(r"t = ([0-9.]+) s", run["reason"]).group(1))
     # the reason's time is the trace's (0 at the take-over, 3 s into SUMO's clock), at the
     # end of its last step
-    assert t_reason == pytest.approx(trace["time_s"].iloc[-1] + 0.05, abs=1e-6)
-    assert sumo_time_s - t_reason > 2.9
+    assert t_reason == pytest.approx(run["last_time_s"] + 0.05, abs=1e-6)
+    assert run["sumo_time_s"] - t_reason > 2.9
 
 
 def test_take_over_of_a_vehicle_that_never_appears_is_no_ego(foreign):
-    ego, trace, _ = user_loop(foreign, "vehX")
-    assert ego.outcome is not None and ego.outcome.status == "no_ego"
-    assert "vehX" in ego.outcome.reason
-    assert trace.empty and "lat_err_m" in trace.columns
+    run = user_loop(foreign, "vehX")
+    assert run["status"] == "no_ego"
+    assert "vehX" in run["reason"]
+    assert run["rows"] == 0 and "lat_err_m" in run["columns"]

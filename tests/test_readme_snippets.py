@@ -1,7 +1,9 @@
 """The README's Python snippets run as written (in a directory holding the files they name)."""
 
+import json
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -50,18 +52,23 @@ def city(d: Path, toml: str) -> None:
     (d / "takeover.toml").write_text(toml)
 
 
-def test_plugin_snippets_run(tmp_path, monkeypatch):
+def test_plugin_snippets_run(tmp_path):
     [toml] = readme_blocks("toml", "Plugin mode")
     [snippet] = readme_blocks("python", "Plugin mode")
     city(tmp_path, toml)
-    monkeypatch.chdir(tmp_path)
-    scope: dict = {}
-    exec(compile(snippet, "README.md (plugin mode)", "exec"), scope)  # noqa: S102 - our README
-    ego, trace = scope["ego"], scope["trace"]
+    # in a fresh process, as the README advises: libsumo may crash on a later start in a
+    # process that has run a TakeOver (tests/test_plugin.py)
+    report = ('\nimport json\nprint(json.dumps({"status": ego.outcome.status if ego.outcome else None, '
+              '"rows": len(trace), "max_abs_lat_err_m": float(trace["lat_err_m"].abs().max())}))\n')
+    (tmp_path / "snippet.py").write_text(snippet + report)
+    proc = subprocess.run([sys.executable, "snippet.py"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = json.loads(proc.stdout.strip().splitlines()[-1])
     # the 500 m route at 15 m/s ends before the scenario's 60 s: the vehicle's own route end
-    assert ego.outcome is not None and ego.outcome.status == "route_end", ego.outcome
-    assert len(trace) > 400  # about 33 s of driving at 0.05 s
-    assert trace["lat_err_m"].abs().max() < 0.3
+    assert run["status"] == "route_end", run
+    assert run["rows"] > 400  # about 33 s of driving at 0.05 s
+    assert run["max_abs_lat_err_m"] < 0.3
 
 
 def test_takeover_refuses_sumo_default_step_with_the_fix(tmp_path, monkeypatch):
