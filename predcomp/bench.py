@@ -451,9 +451,15 @@ def _grid_config(d: Path, vehicles: int, seed: int) -> Path:
     return routes
 
 
+#: Steps of the growth loops left out of their timing: the ego departs at t = 0 and is taken
+#: over within them, and the take-over's one-time cost (building its course) is not a step's.
+GROWTH_WARMUP_STEPS = 20
+
+
 def _growth_loop_s(task: tuple) -> tuple[float, int, str | None]:
     """Worker (a fresh spawned process: libsumo cannot run a second simulation after a
-    take-over in the same process): (loop wall time, s; vehicles running; ego outcome)."""
+    take-over in the same process): (wall time of the steps after `GROWTH_WARMUP_STEPS`, s;
+    vehicles running; ego outcome, ``late_take_over`` if it was not taken over by then)."""
     cfg, takeover, steps, seed = task
     import libsumo
 
@@ -464,15 +470,20 @@ def _growth_loop_s(task: tuple) -> tuple[float, int, str | None]:
                    "--no-warnings", "true", "--collision.action", "none", "--time-to-teleport", "-1"])
     try:
         ego = TakeOver(libsumo, "ego", takeover) if takeover else None
+        late = False
         t0 = time.perf_counter()
-        for _ in range(steps):
+        for k in range(steps):
+            if k == GROWTH_WARMUP_STEPS:
+                late = ego is not None and ego.session is None
+                t0 = time.perf_counter()
             libsumo.simulationStep()
             if ego is not None:
                 ego.step()
                 if ego.outcome:
                     break
         loop_s = time.perf_counter() - t0
-        outcome = None if ego is None else (ego.outcome.status if ego.outcome else "running")
+        outcome = None if ego is None else ("late_take_over" if late else
+                                            ego.outcome.status if ego.outcome else "running")
         return loop_s, int(libsumo.vehicle.getIDCount()), outcome
     finally:
         libsumo.close()
@@ -486,13 +497,15 @@ def network_growth(vehicles: tuple[int, ...] = GROWTH_VEHICLES, sim_s: float = 2
     Bare: the caller's loop steps SUMO and SUMO drives the ego. Plugin: the same loop with
     `predcomp.plugin.TakeOver` driving the ego (MPC, plant, observation by subscription).
     Each loop runs in its own spawned process, interleaved, best of ``repeats``;
-    ``extra_step_ms`` is (plugin - bare) / steps.
+    ``extra_step_ms`` is (plugin - bare) / steps, over the steps after the take-over's
+    warm-up (`GROWTH_WARMUP_STEPS`).
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     out: dict[str, Any] = {}
     steps = int(round(sim_s / 0.05))
+    timed = steps - GROWTH_WARMUP_STEPS
     ctx = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="predcomp-grid-") as tmp:
         d = Path(tmp)
@@ -512,9 +525,9 @@ def network_growth(vehicles: tuple[int, ...] = GROWTH_VEHICLES, sim_s: float = 2
                         loop_s, running, o = pool.submit(_growth_loop_s, (str(cfg), mode, steps, seed)).result()
                     (plugin if mode else bare).append(loop_s)
                     outcome = o if mode else outcome
-            out[n] = {"vehicles_running": running, "ego": outcome, "bare_step_ms": 1e3 * min(bare) / steps,
-                      "plugin_step_ms": 1e3 * min(plugin) / steps,
-                      "extra_step_ms": 1e3 * (min(plugin) - min(bare)) / steps}
+            out[n] = {"vehicles_running": running, "ego": outcome, "bare_step_ms": 1e3 * min(bare) / timed,
+                      "plugin_step_ms": 1e3 * min(plugin) / timed,
+                      "extra_step_ms": 1e3 * (min(plugin) - min(bare)) / timed}
     return out
 
 
