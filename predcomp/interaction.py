@@ -81,7 +81,10 @@ def _point_segment(px: float, py: float, x0: float, y0: float, x1: float, y1: fl
     den = dx * dx + dy * dy
     t = 0.0 if den <= 0.0 else max(0.0, min(1.0, ((px - x0) * dx + (py - y0) * dy) / den))
     qx, qy = x0 + t * dx, y0 + t * dy
-    return (px - qx) ** 2 + (py - qy) ** 2, qx, qy
+    ex, ey = px - qx, py - qy
+    # products, not ``** 2``: CPython's float power calls C pow(), which can differ from
+    # x * x in the last bit; the numba kernel multiplies, and the two must agree exactly
+    return ex * ex + ey * ey, qx, qy
 
 
 def box_gap(a: Box, b: Box) -> tuple[float, tuple[float, float], tuple[float, float]]:
@@ -169,7 +172,7 @@ def _gap_of(ca, cb, ax, ay, bx, by):
                 den = dx * dx + dy * dy
                 t = 0.0 if den <= 0.0 else max(0.0, min(1.0, ((px - x0) * dx + (py - y0) * dy) / den))
                 qx, qy = x0 + t * dx, y0 + t * dy
-                d2 = (px - qx) ** 2 + (py - qy) ** 2
+                d2 = (px - qx) * (px - qx) + (py - qy) * (py - qy)
                 if d2 < best:
                     best = d2
                     if side == 0:

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from predcomp.interaction import (
@@ -115,6 +115,10 @@ finite = dict(allow_nan=False, allow_infinity=False)
        others=st.lists(st.tuples(st.floats(-60, 60, **finite), st.floats(-60, 60, **finite),
                                  st.floats(-4, 4, **finite), st.floats(3, 18, **finite),
                                  st.floats(1.5, 2.6, **finite), st.floats(0, 40, **finite)), min_size=1, max_size=6))
+# found by hypothesis: the gap's squared y difference is 3624.413617891278 by CPython's
+# ``** 2`` (C pow) and 3624.4136178912786 by a product, so the two must both multiply
+@example(ego=(1.0, 2.6, 2.6, 3.0, 2.081711840133629, 0.0, 0.0),
+         others=[(0.0, -59.53267402744961, 1.9311033645977673, 3.0, 1.5, 0.0)])
 def test_nearby_contacts_equals_box_gap_and_ttc_bit_for_bit(ego, others):
     # the loop's numba kernel against its plain-Python specification (exact equality:
     # the trace must not change with the implementation)
