@@ -100,19 +100,12 @@ def _plugin_run(task: tuple) -> dict:
 
 
 def plugin_runs(work: Path) -> dict:
-    from predcomp.bench import _grid_config
+    from predcomp.bench import grid_city
 
     runs = {}
     ctx = multiprocessing.get_context("spawn")
     for n in PLUGIN_VEHICLES:
-        routes = _grid_config(work, n, 1)
-        cfg = work / f"grid_{n}.sumocfg"
-        cfg.write_text(f'<configuration><input><net-file value="grid.net.xml"/><route-files '
-                       f'value="{routes.name}"/></input><time><step-length value="0.05"/></time>'
-                       '</configuration>')
-        takeover = work / f"takeover_{n}.toml"
-        takeover.write_text(f'road_type = "other"\nsumocfg = "{cfg.name}"\nduration_s = 60.0\n'
-                            '[ego]\ntake_over = "ego"\nspeed_mps = 12.0\n')
+        cfg, takeover = grid_city(work, n, 1)
         with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
             runs[f"plugin_grid_{n}"] = pool.submit(
                 _plugin_run, (str(cfg), str(takeover), int(PLUGIN_SIM_S / 0.05), 1)).result()

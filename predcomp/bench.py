@@ -414,9 +414,10 @@ def dense_vs_bare(name: str = DENSE, repeats: int = 3, controller: str = "mpc") 
 GROWTH_VEHICLES = (100, 1000)
 
 
-def _grid_config(d: Path, vehicles: int, seed: int) -> Path:
+def grid_city(d: Path, vehicles: int, seed: int) -> tuple[Path, Path]:
     """A generated 12 x 12 grid city (150 m blocks, 2 lanes each way) with ``vehicles``
-    random-walk cars inserted over the first 5 s and the ego ``ego`` on a straight row."""
+    random-walk cars inserted over the first 5 s and the ego ``ego`` on a straight row,
+    written into ``d``: (its .sumocfg at 0.05 s steps, a scenario taking over ``ego``)."""
     import subprocess
     import xml.etree.ElementTree as ET
 
@@ -448,7 +449,14 @@ def _grid_config(d: Path, vehicles: int, seed: int) -> Path:
         v.append(ET.Element("route", edges=" ".join(e.getID() for e in walk)))
     routes = d / f"grid_{vehicles}.rou.xml"
     ET.ElementTree(root).write(routes)
-    return routes
+    cfg = d / f"grid_{vehicles}.sumocfg"
+    cfg.write_text(f'<configuration><input><net-file value="{net_file.name}"/><route-files '
+                   f'value="{routes.name}"/></input><time><step-length value="0.05"/></time>'
+                   '</configuration>')
+    takeover = d / f"takeover_{vehicles}.toml"
+    takeover.write_text(f'road_type = "other"\nsumocfg = "{cfg.name}"\nduration_s = 60.0\n'
+                        '[ego]\ntake_over = "ego"\nspeed_mps = 12.0\n')
+    return cfg, takeover
 
 
 #: Steps of the growth loops left out of their timing: the ego departs at t = 0 and is taken
@@ -510,14 +518,7 @@ def network_growth(vehicles: tuple[int, ...] = GROWTH_VEHICLES, sim_s: float = 2
     with tempfile.TemporaryDirectory(prefix="predcomp-grid-") as tmp:
         d = Path(tmp)
         for n in vehicles:
-            routes = _grid_config(d, n, seed)
-            cfg = d / f"grid_{n}.sumocfg"
-            cfg.write_text(f'<configuration><input><net-file value="grid.net.xml"/><route-files '
-                           f'value="{routes.name}"/></input><time><step-length value="0.05"/></time>'
-                           '</configuration>')
-            takeover = d / f"takeover_{n}.toml"
-            takeover.write_text(f'road_type = "other"\nsumocfg = "{cfg.name}"\nduration_s = 60.0\n'
-                                '[ego]\ntake_over = "ego"\nspeed_mps = 12.0\n')
+            cfg, takeover = grid_city(d, n, seed)
             bare, plugin, running, outcome = [], [], 0, None
             for _ in range(repeats):
                 for mode in (None, str(takeover)):
