@@ -8,10 +8,11 @@ slower after it. The counter-check: a fixed workload that does not depend on tra
 plant control step and 5 footprint gaps on fixed boxes) timed right after each bare
 SUMO step with 100 and with 1000 vehicles, and with no SUMO step in between.
 
-    python benchmarks/cache_after_sumo_step.py
+    python benchmarks/cache_after_sumo_step.py [--rounds 5]
 
-Prints the workload's median time per step in each case; if the explanation holds, it is
-slower after the 1000-vehicle step although the work is identical.
+Prints the workload's median time per step in each case per round, interleaved, and the
+medians and ranges of the ratios over the rounds; if the explanation holds, it is slower
+after the 1000-vehicle step although the work is identical.
 """
 
 from __future__ import annotations
@@ -55,31 +56,44 @@ def timed(run, step=None) -> float:
     return 1e6 * statistics.median(times)
 
 
-def main() -> None:
+def after_sumo_steps_us(run, cfg: Path) -> float:
+    """`timed` of ``run`` after each bare SUMO step of ``cfg``, once every vehicle is in."""
     import libsumo
 
-    from predcomp.bench import _grid_config
     from predcomp.sumo_bridge import sumo_binary
 
+    libsumo.start([str(sumo_binary()), "-c", str(cfg), "--seed", "1", "--no-step-log", "true",
+                   "--no-warnings", "true", "--collision.action", "none", "--time-to-teleport", "-1"])
+    try:
+        for _ in range(100):  # every vehicle inserted (over the first 5 s)
+            libsumo.simulationStep()
+        return timed(run, libsumo.simulationStep)
+    finally:
+        libsumo.close()
+
+
+def main() -> None:
+    import argparse
+
+    from predcomp.bench import grid_city
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the three cases")
+    rounds = ap.parse_args().rounds
     run = workload()
-    print(f"no SUMO step in between: {timed(run):.1f} us", flush=True)
+    ratios_none, ratios_100 = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
-        for n in (100, 1000):
-            routes = _grid_config(d, n, 1)
-            cfg = d / f"grid_{n}.sumocfg"
-            cfg.write_text(f'<configuration><input><net-file value="grid.net.xml"/><route-files '
-                           f'value="{routes.name}"/></input><time><step-length value="0.05"/></time>'
-                           '</configuration>')
-            libsumo.start([str(sumo_binary()), "-c", str(cfg), "--seed", "1", "--no-step-log", "true",
-                           "--no-warnings", "true", "--collision.action", "none", "--time-to-teleport", "-1"])
-            try:
-                for _ in range(100):  # every vehicle inserted (over the first 5 s)
-                    libsumo.simulationStep()
-                print(f"after each bare SUMO step, {libsumo.vehicle.getIDCount()} vehicles: "
-                      f"{timed(run, libsumo.simulationStep):.1f} us", flush=True)
-            finally:
-                libsumo.close()
+        cfgs = {n: grid_city(Path(tmp), n, 1)[0] for n in (100, 1000)}
+        for i in range(rounds):
+            alone = timed(run)
+            after = {n: after_sumo_steps_us(run, cfg) for n, cfg in cfgs.items()}
+            ratios_none.append(after[1000] / alone)
+            ratios_100.append(after[1000] / after[100])
+            print(f"round {i + 1}: back to back {alone:.0f} us, after a 100-vehicle step {after[100]:.0f} us, "
+                  f"after a 1000-vehicle step {after[1000]:.0f} us", flush=True)
+    print(f"after a 1000-vehicle step / back to back: median {statistics.median(ratios_none):.2f} "
+          f"[{min(ratios_none):.2f}, {max(ratios_none):.2f}]; / after a 100-vehicle step: median "
+          f"{statistics.median(ratios_100):.2f} [{min(ratios_100):.2f}, {max(ratios_100):.2f}] ({rounds} rounds)")
 
 
 if __name__ == "__main__":
