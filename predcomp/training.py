@@ -176,13 +176,19 @@ def _val_score(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     return float(np.mean((y_true - y_pred) ** 2))
 
 
+def _fold_hidden_layer(settings: TrainSettings, h_nodes: int, fold: int, n_inputs: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The random hidden layer (weights, biases) an ELM of ``h_nodes`` gets on validation fold ``fold``."""
+    rng = np.random.default_rng([settings.seed, h_nodes, fold])
+    return rng.uniform(-1, 1, (h_nodes, n_inputs)), rng.uniform(-1, 1, h_nodes)
+
+
 def _select_elm(z: np.ndarray, t: np.ndarray, folds, settings: TrainSettings) -> tuple[float, int]:
     hidden = (settings.hidden_nodes,) if settings.hidden_nodes is not None else settings.hidden_grid
     scores: dict[tuple[float, int], list[float]] = {}
     for h_nodes in hidden:
         for fold, (tr, va) in enumerate(folds):
-            rng = np.random.default_rng([settings.seed, h_nodes, fold])
-            w, b = rng.uniform(-1, 1, (h_nodes, z.shape[1])), rng.uniform(-1, 1, h_nodes)
+            w, b = _fold_hidden_layer(settings, h_nodes, fold, z.shape[1])
             h_tr, h_va = hidden_output(z[tr], w, b), hidden_output(z[va], w, b)
             mean = t[tr].mean(axis=0)
             for c, beta in zip(settings.c_grid, ridge_path(h_tr, t[tr] - mean, settings.c_grid)):
@@ -199,9 +205,7 @@ def _heldout_rmse(kind: str, z: np.ndarray, t: np.ndarray, folds, settings: Trai
     n = 0
     for fold, (tr, va) in enumerate(folds):
         if kind == "elm":
-            h_nodes = choices["hidden_nodes"]
-            rng = np.random.default_rng([settings.seed, h_nodes, fold])
-            w, b = rng.uniform(-1, 1, (h_nodes, z.shape[1])), rng.uniform(-1, 1, h_nodes)
+            w, b = _fold_hidden_layer(settings, choices["hidden_nodes"], fold, z.shape[1])
             mean = t[tr].mean(axis=0)
             [beta] = ridge_path(hidden_output(z[tr], w, b), t[tr] - mean, (choices["c"],))
             pred = hidden_output(z[va], w, b) @ beta + mean
