@@ -21,31 +21,35 @@ def test_os_rejected_scenario_path_exits_2_naming_it(capsys):
     assert "Traceback" not in err
 
 
-def test_model_option_is_checked_against_the_scenarios_features(tmp_path, capsys):
-    scenario = tmp_path / "s.toml"
+MODEL = MODELS / "invariant_elm.npz"
+# the same words as for [estimator] model_file (tests/scenarios_broken/model_wrong_feature_set.toml)
+FEATURE_MISMATCH = f"--model {MODEL}: model was trained on feature set 'invariant', the scenario asks for 'paper'"
+
+
+def scenario_asking_for_paper_features(folder: Path) -> Path:
+    """The curve scenario, 1 s long, with ``[estimator] features = "paper"``."""
+    scenario = folder / "s.toml"
     scenario.write_text(CURVE.read_text().replace("duration_s = 30.0", "duration_s = 1.0")
                         .replace('net = "', f'net = "{REPO}/')
                         + '\n[estimator]\nfeatures = "paper"\n')
-    model = MODELS / "invariant_elm.npz"
-    assert main(["run", str(scenario), "--controller", "mpc+elm", "--model", str(model),
+    return scenario
+
+
+def test_model_option_is_checked_against_the_scenarios_features(tmp_path, capsys):
+    scenario = scenario_asking_for_paper_features(tmp_path)
+    assert main(["run", str(scenario), "--controller", "mpc+elm", "--model", str(MODEL),
                  "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err
-    # the same words as for [estimator] model_file (tests/scenarios_broken/model_wrong_feature_set.toml)
-    assert f"--model {model}: model was trained on feature set 'invariant', the scenario asks for 'paper'" in err
+    assert FEATURE_MISMATCH in capsys.readouterr().err
 
 
 def test_batch_model_option_is_checked_against_the_scenarios_features(tmp_path, capsys):
-    scenario = tmp_path / "s.toml"
-    scenario.write_text(CURVE.read_text().replace('net = "', f'net = "{REPO}/')
-                        + '\n[estimator]\nfeatures = "paper"\n')
-    model = MODELS / "invariant_elm.npz"
-    assert main(["batch", str(scenario), "--controllers", "mpc,mpc+elm", "--model", str(model),
+    scenario = scenario_asking_for_paper_features(tmp_path)
+    assert main(["batch", str(scenario), "--controllers", "mpc,mpc+elm", "--model", str(MODEL),
                  "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err
-    assert f"--model {model}: model was trained on feature set 'invariant', the scenario asks for 'paper'" in err
+    assert FEATURE_MISMATCH in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # refused before any run
     # without a compensated controller the model is unused, so nothing to refuse
-    assert main(["batch", str(scenario), "--controllers", "mpc", "--model", str(model), "--contexts", "free",
+    assert main(["batch", str(scenario), "--controllers", "mpc", "--model", str(MODEL), "--contexts", "free",
                  "--seeds", "1", "--out", str(tmp_path / "p")]) == 0
 
 
