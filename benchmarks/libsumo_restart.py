@@ -25,11 +25,8 @@ from pathlib import Path
 TESTS = Path(__file__).resolve().parents[1] / "tests"
 
 TRIAL = """
-import sys
 from pathlib import Path
-sys.path.insert(0, {tests!r})
 import libsumo
-import test_plugin as tp
 from predcomp.cosim import run_scenario
 from predcomp.plugin import TakeOver
 from predcomp.scenario import load_scenario
@@ -55,36 +52,21 @@ for i in range(n):
 """
 
 
-def build(folder: Path) -> Path:
-    """The plugin tests' foreign net, routes, configuration and take-over scenario."""
-    sys.path.insert(0, str(TESTS))
-    import test_plugin as tp
-
-    from predcomp.nets import find_netconvert
-
-    (folder / "foreign.nod.xml").write_text(tp.NODES)
-    (folder / "foreign.edg.xml").write_text(tp.EDGES)
-    subprocess.run([str(find_netconvert()), "-n", "foreign.nod.xml", "-e", "foreign.edg.xml",
-                    "-o", "foreign.net.xml", "--no-turnarounds"], cwd=folder, check=True, capture_output=True)
-    (folder / "foreign.rou.xml").write_text(tp.ROUTES)
-    (folder / "foreign.sumocfg").write_text(tp.CONFIG)
-    (folder / "takeover.toml").write_text('road_type = "other"\nsumocfg = "foreign.sumocfg"\n'
-                                          'duration_s = 45.0\n[ego]\ntake_over = "veh0"\nspeed_mps = 25.0\n')
-    return folder
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=4, help="fresh processes per mode")
     ap.add_argument("--simulations", type=int, default=8, help="simulations per process")
     ap.add_argument("--modes", default="user-takeover,user-plain,predcomp-run")
     args = ap.parse_args()
+    sys.path.insert(0, str(TESTS))
+    from test_plugin import write_foreign  # the plugin tests' foreign net and take-over scenario
+
     with tempfile.TemporaryDirectory() as tmp:
-        folder = build(Path(tmp))
+        folder = write_foreign(Path(tmp))
         for mode in args.modes.split(","):
             crashed = 0
             for _ in range(args.trials):
-                code = TRIAL.format(tests=str(TESTS), folder=str(folder), mode=mode, n=args.simulations)
+                code = TRIAL.format(folder=str(folder), mode=mode, n=args.simulations)
                 proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
                 crashed += proc.returncode != 0
             print(f"{mode:14s} crashed in {crashed} of {args.trials} processes "

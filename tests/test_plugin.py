@@ -41,7 +41,11 @@ CONFIG = """<configuration>
 @pytest.fixture(scope="module")
 def foreign(tmp_path_factory) -> Path:
     """A SUMO scenario written outside the project, and a take-over scenario file for it."""
-    d = tmp_path_factory.mktemp("foreign")
+    return write_foreign(tmp_path_factory.mktemp("foreign"))
+
+
+def write_foreign(d: Path) -> Path:
+    """Write the foreign net, routes, .sumocfg and take-over scenario (of ``veh0``) into ``d``."""
     (d / "foreign.nod.xml").write_text(NODES)
     (d / "foreign.edg.xml").write_text(EDGES)
     subprocess.run([str(find_netconvert()), "-n", "foreign.nod.xml", "-e", "foreign.edg.xml",
