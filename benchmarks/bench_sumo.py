@@ -34,7 +34,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from predcomp.sumo_bridge import SumoBridge, SumoOptions
+from predcomp.sim.sumo_bridge import SumoBridge, SumoOptions
 
 LANE_W = 3.75
 LANE1_Y = -1.5 * LANE_W  # centre of lane 1 (netconvert puts one-way lanes right of the node line)

@@ -27,9 +27,9 @@ STEPS = 400
 
 def workload():
     """One plant control step and 5 footprint gaps: fixed inputs, no traffic."""
-    from predcomp.interaction import Box, box_gap
-    from predcomp.plant import Plant
-    from predcomp.vehicles import preset
+    from predcomp.sim.interaction import Box, box_gap
+    from predcomp.vehicle.plant import Plant
+    from predcomp.vehicle.vehicles import preset
 
     plant = Plant(preset("d_class_sedan"))
     state = plant.initial_state(0.0, 0.0, 0.0, 20.0)
@@ -60,7 +60,7 @@ def after_sumo_steps_us(run, cfg: Path) -> float:
     """`timed` of ``run`` after each bare SUMO step of ``cfg``, once every vehicle is in."""
     import libsumo
 
-    from predcomp.sumo_bridge import sumo_binary
+    from predcomp.sim.sumo_bridge import sumo_binary
 
     libsumo.start([str(sumo_binary()), "-c", str(cfg), "--seed", "1", "--no-step-log", "true",
                    "--no-warnings", "true", "--collision.action", "none", "--time-to-teleport", "-1"])
@@ -75,7 +75,7 @@ def after_sumo_steps_us(run, cfg: Path) -> float:
 def main() -> None:
     import argparse
 
-    from predcomp.bench import grid_city
+    from predcomp.experiments.bench import grid_city
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the three cases")

@@ -58,7 +58,7 @@ def shipped_model(out: Path) -> Path:
 
 def envelope_excess(model, trace) -> tuple[np.ndarray, np.ndarray]:
     """Per step and feature: how far outside the training envelope, training std (0 inside)."""
-    from predcomp.features import trace_features
+    from predcomp.learning.features import trace_features
 
     x = trace_features(trace, model.feature_names)
     z = (x - model.x_scaler.mean) / model.x_scaler.scale
@@ -70,9 +70,9 @@ def run_route(fnet, folder: Path, model, floor_scale: float) -> list[dict]:
 
     import foreign_nets as fn
 
-    from predcomp.cosim import run_scenario
     from predcomp.errors import ScenarioError
     from predcomp.scenario import load_scenario
+    from predcomp.sim.cosim import run_scenario
 
     rows = []
     for factor in SPEED_FACTORS:
@@ -155,7 +155,7 @@ def main() -> None:
     logging.basicConfig(level=logging.ERROR)
     import foreign_nets as fn
 
-    from predcomp.estimators import load_model
+    from predcomp.learning.estimators import load_model
 
     args.out.mkdir(parents=True, exist_ok=True)
     model = load_model(args.model or shipped_model(args.out))

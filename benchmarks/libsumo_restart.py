@@ -6,7 +6,7 @@ a small netconvert net (the plugin tests' foreign net) and reports how it ended.
 * ``user-takeover``: the user's own ``libsumo.start`` and loop with a `TakeOver`
   (alternately 400 steps with the vehicle still driving at ``close``, and to its route end);
 * ``user-plain``: the same loop without a TakeOver;
-* ``predcomp-run``: `predcomp.cosim.run_scenario` of the take-over scenario (predcomp
+* ``predcomp-run``: `predcomp.sim.cosim.run_scenario` of the take-over scenario (predcomp
   starts and closes SUMO itself).
 
     python benchmarks/libsumo_restart.py --trials 4 --simulations 8
@@ -27,10 +27,10 @@ TESTS = Path(__file__).resolve().parents[1] / "tests"
 TRIAL = """
 from pathlib import Path
 import libsumo
-from predcomp.cosim import run_scenario
-from predcomp.plugin import TakeOver
+from predcomp.sim.cosim import run_scenario
+from predcomp.sim.plugin import TakeOver
 from predcomp.scenario import load_scenario
-from predcomp.sumo_bridge import sumo_binary
+from predcomp.sim.sumo_bridge import sumo_binary
 
 folder, mode, n = Path({folder!r}), {mode!r}, {n}
 for i in range(n):

@@ -37,7 +37,7 @@ PLUGIN_SIM_S = 20.0
 
 def _trace_fingerprint(csv_text: str) -> dict:
     """Per column, the sha256 of its text as trace.csv has it (timing columns left out)."""
-    from predcomp.cosim import TIMING_COLUMNS
+    from predcomp.sim.cosim import TIMING_COLUMNS
 
     trace = pd.read_csv(io.StringIO(csv_text), dtype=str, keep_default_na=False)
     return {c: hashlib.sha256("\n".join(trace[c]).encode()).hexdigest()
@@ -45,13 +45,13 @@ def _trace_fingerprint(csv_text: str) -> dict:
 
 
 def _plain_metrics(metrics: dict) -> dict:
-    from predcomp.batch import is_timing_key
+    from predcomp.experiments.batch import is_timing_key
 
     return {k: v for k, v in metrics.items() if not is_timing_key(k) and k not in COLUMN_SET_KEYS}
 
 
 def batch_runs(model: str, out_dir: Path) -> dict:
-    from predcomp.batch import plan_batch, run_batch
+    from predcomp.experiments.batch import plan_batch, run_batch
 
     runs = {}
     plans = [plan_batch([str(p) for p in sorted((REPO / "scenarios").glob("*.toml"))], CONTROLLERS,
@@ -77,9 +77,9 @@ def _plugin_run(task: tuple) -> dict:
     cfg, takeover, steps, seed = task
     import libsumo
 
-    from predcomp.metrics import interaction_metrics, tracking_metrics
-    from predcomp.plugin import TakeOver
-    from predcomp.sumo_bridge import sumo_binary
+    from predcomp.sim.metrics import interaction_metrics, tracking_metrics
+    from predcomp.sim.plugin import TakeOver
+    from predcomp.sim.sumo_bridge import sumo_binary
 
     libsumo.start([str(sumo_binary()), "-c", cfg, "--seed", str(seed), "--no-step-log", "true",
                    "--no-warnings", "true", "--collision.action", "none", "--time-to-teleport", "-1"])
@@ -100,7 +100,7 @@ def _plugin_run(task: tuple) -> dict:
 
 
 def plugin_runs(work: Path) -> dict:
-    from predcomp.bench import grid_city
+    from predcomp.experiments.bench import grid_city
 
     runs = {}
     ctx = multiprocessing.get_context("spawn")

@@ -10,7 +10,7 @@ the time spent crawling, ``runs/<id>/trace.csv``. Prints per context:
   target;
 - ``below_1mps_max``: the largest share of a run's time with ``vx_mps < 1``;
 - ``past_feature_min_m``: how far the ego got, at least, beyond the start of the road's
-  characteristic part (`predcomp.contexts.feature_start_m`; NaN on roads without one);
+  characteristic part (`predcomp.experiments.contexts.feature_start_m`; NaN on roads without one);
 - conflicts and emergency brakes the ego caused, and the scripted manoeuvres that waited.
 
 Usage::
@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--scenarios", type=Path, default=Path("scenarios"),
                     help="folder of the batch's scenario files (for the characteristic part)")
     args = ap.parse_args()
-    from predcomp.contexts import feature_start_m
+    from predcomp.experiments.contexts import feature_start_m
     from predcomp.scenario import load_scenario
 
     runs = pd.read_csv(args.out / "metrics.csv")

@@ -32,7 +32,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 def _cmd_nets_build(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.nets import build_all, check_all
+    from predcomp.road.nets import build_all, check_all
 
     root = Path(args.dir)
     if args.check:
@@ -55,7 +55,7 @@ def _cmd_nets_build(args: argparse.Namespace) -> int:
 def _cmd_nets_generate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.netgen import generate_all
+    from predcomp.road.netgen import generate_all
 
     for path in generate_all(Path(args.dir)):
         print(f"wrote {path}")
@@ -63,7 +63,7 @@ def _cmd_nets_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_vehicle_list(args: argparse.Namespace) -> int:
-    from predcomp.vehicles import DEFAULT_PRESET, PRESET_NAMES, preset
+    from predcomp.vehicle.vehicles import DEFAULT_PRESET, PRESET_NAMES, preset
 
     for name in PRESET_NAMES:
         v = preset(name)
@@ -75,8 +75,8 @@ def _cmd_vehicle_list(args: argparse.Namespace) -> int:
 def _cmd_vehicle_show(args: argparse.Namespace) -> int:
     import json
 
-    from predcomp.vehicle_file import load_vehicle
-    from predcomp.vehicles import describe
+    from predcomp.vehicle.vehicle_file import load_vehicle
+    from predcomp.vehicle.vehicles import describe
 
     info = describe(load_vehicle(args.name))
     if args.json:
@@ -95,9 +95,9 @@ def _cmd_vehicle_show(args: argparse.Namespace) -> int:
 def _cmd_vehicle_validate(args: argparse.Namespace) -> int:
     import json
 
-    from predcomp.handling import format_validation, validate_vehicle, validation_markdown
-    from predcomp.vehicle_file import base_preset, load_vehicle
-    from predcomp.vehicles import PRESET_NAMES
+    from predcomp.vehicle.handling import format_validation, validate_vehicle, validation_markdown
+    from predcomp.vehicle.vehicle_file import base_preset, load_vehicle
+    from predcomp.vehicle.vehicles import PRESET_NAMES
 
     names = [args.name] if args.name else list(PRESET_NAMES)
     results = [validate_vehicle(load_vehicle(n), vehicle_class=base_preset(n)) for n in names]
@@ -115,9 +115,9 @@ def _cmd_maneuver(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from predcomp.errors import UsageError
-    from predcomp.openloop import run_maneuver
-    from predcomp.vehicle_file import load_vehicle
-    from predcomp.vehicles import DEFAULT_PRESET
+    from predcomp.vehicle.openloop import run_maneuver
+    from predcomp.vehicle.vehicle_file import load_vehicle
+    from predcomp.vehicle.vehicles import DEFAULT_PRESET
 
     vehicle = load_vehicle(args.vehicle or DEFAULT_PRESET)
     problems = []
@@ -171,11 +171,11 @@ def _times(factor: float) -> str:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.controllers import CONTROLLERS
-    from predcomp.cosim import COMPENSATED, COMPLETED, run_scenario
+    from predcomp.control.controllers import CONTROLLERS
     from predcomp.errors import ScenarioError, UsageError
-    from predcomp.results import write_run
+    from predcomp.experiments.results import write_run
     from predcomp.scenario import load_scenarios
+    from predcomp.sim.cosim import COMPENSATED, COMPLETED, run_scenario
     from predcomp.tomlcheck import did_you_mean
 
     scenarios = load_scenarios(args.scenarios)
@@ -184,11 +184,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if name not in CONTROLLERS:
             raise UsageError(f"--controller: unknown '{name}'{did_you_mean(name, CONTROLLERS)}; "
                              f"choose from {', '.join(CONTROLLERS)}")
-    from predcomp.estimators import load_estimators
+    from predcomp.learning.estimators import load_estimators
 
     estimators = load_estimators(args.model) if args.model else None
     if args.model and any(name in COMPENSATED for name in controllers):
-        from predcomp.estimators import load_model
+        from predcomp.learning.estimators import load_model
         from predcomp.scenario import model_feature_problems
 
         by_path = {path: load_model(path) for path in args.model}
@@ -235,8 +235,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from predcomp.errors import UsageError
-    from predcomp.reproduce import collect
-    from predcomp.results import write_atomic
+    from predcomp.experiments.results import write_atomic
+    from predcomp.experiments.runs import collect
     from predcomp.scenario import load_scenarios
 
     out = Path(args.out)
@@ -254,8 +254,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from predcomp.reproduce import train_files
-    from predcomp.training import TrainSettings
+    from predcomp.experiments.reproduce import train_files
+    from predcomp.learning.training import TrainSettings
 
     settings = TrainSettings(feature_set=args.features,
                              hidden_nodes=None if args.hidden == "auto" else int(args.hidden),
@@ -271,10 +271,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.reproduce import ReproduceSettings, reproduce
-    from predcomp.training import TrainSettings
-
     from predcomp.errors import UsageError
+    from predcomp.experiments.reproduce import ReproduceSettings, reproduce
+    from predcomp.learning.training import TrainSettings
 
     if args.runs < 1 or args.workers < 1:
         raise UsageError(f"--runs and --workers must be >= 1, got {args.runs} and {args.workers}")
@@ -346,7 +345,7 @@ class ProgressLines:
         self.every = every if every is not None else max(1, min(10, -(-todo // 10)))
 
     def line(self, p) -> str:
-        """The progress line for a `predcomp.batch.BatchProgress`."""
+        """The progress line for a `predcomp.experiments.batch.BatchProgress`."""
         finished = p.done + p.already_finished
         pct = 100.0 * finished / self.total if self.total else 100.0
         last = ""
@@ -366,7 +365,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from predcomp.batch import is_finished, parse_seeds, plan_batch, run_batch
+    from predcomp.experiments.batch import is_finished, parse_seeds, plan_batch, run_batch
 
     seeds = None
     if args.seeds:
@@ -405,7 +404,7 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.report import write_report
+    from predcomp.experiments.report import write_report
 
     path = write_report(Path(args.dir))
     print(f"wrote {path} and {path.parent / 'figures'}/")
@@ -416,9 +415,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from predcomp.bench import BenchSettings, format_table, run_bench
     from predcomp.errors import UsageError
-    from predcomp.results import write_atomic
+    from predcomp.experiments.bench import BenchSettings, format_table, run_bench
+    from predcomp.experiments.results import write_atomic
 
     out = Path(args.out)
     if not out.parent.is_dir():
@@ -528,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("dir", nargs="?", default="sumo_nets", metavar="DIR", help="networks root (default: ./sumo_nets)")
     q.add_argument("--check", action="store_true", help="compare committed nets with a fresh build; exit 1 on differences")
     q.set_defaults(handler=_cmd_nets_build)
-    q = nets_sub.add_parser("generate", help="rewrite the plain-XML sources from predcomp.netgen")
+    q = nets_sub.add_parser("generate", help="rewrite the plain-XML sources from predcomp.road.netgen")
     q.add_argument("dir", nargs="?", default="sumo_nets", metavar="DIR", help="networks root (default: ./sumo_nets)")
     q.set_defaults(handler=_cmd_nets_generate)
 

@@ -42,7 +42,7 @@ class SumoError(PredcompError):
 
 
 class VehicleFileError(ScenarioError):
-    """One or more problems in a vehicle file (`predcomp.vehicle_file`); exit 2.
+    """One or more problems in a vehicle file (`predcomp.vehicle.vehicle_file`); exit 2.
 
     Lines read ``"my_car.toml: tyre.lat_shape_c: must be < 2, got 2.5"``; a
     `ScenarioError`, so code that reports scenario problems reports these too.

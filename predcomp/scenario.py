@@ -3,7 +3,7 @@
 `load_scenario` reads a file with `tomllib`, checks every key (type, range, unknown
 keys with a "did you mean" hint), resolves the net path (relative to the file, then
 to the repository) and the ego's vehicle (a preset, or a vehicle file read by
-`predcomp.vehicle_file`, its problems reported as the scenario's), and checks the ego's
+`predcomp.vehicle.vehicle_file`, its problems reported as the scenario's), and checks the ego's
 route against the built SUMO net — all before SUMO starts. Every problem of every file is collected and raised together as
 one `ScenarioError`, one line each: ``"scenarios/x.toml: ego.speed_mps: must be > 0,
 got -3"``. The file format is documented in README.md ("Scenario files").
@@ -21,14 +21,20 @@ from pathlib import Path
 
 import numpy as np
 
-from predcomp.bicycle import ModelMismatch
+from predcomp.control.compensator import (
+    DEFAULT_INJECTION_GAIN,
+    DEFAULT_LIMIT_RAD,
+    ESTIMATE_FLOOR_SCALE,
+    CompensatorSpec,
+)
+from predcomp.control.mpc import MpcConfig
+from predcomp.control.qp import QP_SOLVERS
 from predcomp.errors import ScenarioError, UsageError
-from predcomp.mpc import MpcConfig
-from predcomp.qp import QP_SOLVERS
 from predcomp.tomlcheck import REQUIRED as _REQUIRED
-from predcomp.tomlcheck import Table, did_you_mean, read_toml_file
-from predcomp.vehicle_file import resolve_vehicle
-from predcomp.vehicles import DEFAULT_PRESET, VehicleParams, preset
+from predcomp.tomlcheck import Table, did_you_mean, read_toml_file, repo_root
+from predcomp.vehicle.bicycle import ModelMismatch
+from predcomp.vehicle.vehicle_file import resolve_vehicle
+from predcomp.vehicle.vehicles import DEFAULT_PRESET, VehicleParams, preset
 
 ROAD_TYPES = (
     "motorway_straight", "motorway_curve", "rural_sbend", "motorway_onramp",
@@ -93,7 +99,7 @@ class ReferenceSpec:
     amplitude_scale: float
     station_x_m: float | None
     # in traffic: "wait" postpones the manoeuvre until the gaps of the lane it enters are
-    # safe (predcomp.tactics.entry_gaps_ok); "forced" goes ahead (conflicts are recorded)
+    # safe (predcomp.sim.tactics.entry_gaps_ok); "forced" goes ahead (conflicts are recorded)
     gap_acceptance: str = "wait"
     # start the manoeuvre when the time to collision with the leader drops to this, s
     # (an evasive manoeuvre), instead of at start_s_m; None: at start_s_m
@@ -111,22 +117,8 @@ class EstimatorSpec:
 
 
 @dataclass(frozen=True)
-class CompensatorSpec:
-    kind: str
-    kp: float | None  # None: model-derived gain, see README
-    ki: float
-    kd: float
-    limit_rad: float
-    injection_gain: float
-    kp_scale: float = 1.0  # multiplies the model-derived gain (kp None)
-    gate_onset: float | None = None  # feedforward slip gate onset (None: compensator.FEEDFORWARD_GATE)
-    injection_gate_onset: float | None = None  # injection slip gate onset (None: compensator.INJECTION_GATE)
-    estimate_floor_scale: float = 0.0  # x the estimator's held-out residual not acted on (compensator.shrink_estimate)
-
-
-@dataclass(frozen=True)
 class TrafficEvent:
-    """One scripted traffic event (see predcomp.traffic for what each kind does).
+    """One scripted traffic event (see predcomp.sim.traffic for what each kind does).
 
     ``duration_s`` is the braking time (lead_brake) or the lateral manoeuvre time
     (cut_in); ``decel_mps2`` and ``after`` apply to lead_brake, ``side`` and
@@ -146,7 +138,7 @@ class TrafficEvent:
 @dataclass(frozen=True)
 class TrafficSpec:
     """``flow_speed_ratio``: the background flow's mean desired speed in the ego's lane
-    over the ego's cruise speed (None: the lane limits; see predcomp.traffic.FlowSpeeds)."""
+    over the ego's cruise speed (None: the lane limits; see predcomp.sim.traffic.FlowSpeeds)."""
 
     context: str
     density_vphpl: float
@@ -181,7 +173,7 @@ class Scenario:
     compensator: CompensatorSpec
     traffic: TrafficSpec
     sumo: SumoSpec = field(default_factory=lambda: SumoSpec(0.5))
-    # [sweep]: (dotted key, values) pairs a batch expands into runs (predcomp.batch)
+    # [sweep]: (dotted key, values) pairs a batch expands into runs (predcomp.experiments.batch)
     sweep: tuple[tuple[str, tuple], ...] = ()
 
     @property
@@ -190,20 +182,13 @@ class Scenario:
         return round(self.duration_s / self.control_period_s)
 
 
-def _repo_root(start: Path) -> Path | None:
-    for folder in (start, *start.parents):
-        if (folder / "pyproject.toml").is_file() or (folder / "sumo_nets").is_dir():
-            return folder
-    return None
-
-
 def _resolve_file(raw: str, source: Path) -> tuple[Path | None, list[Path]]:
     """Find ``raw`` relative to the scenario file, then to the repository root."""
     path = Path(raw)
     if path.is_absolute():
         return (path if path.is_file() else None), [path]
     tried = [source.parent / path]
-    root = _repo_root(source.parent.resolve())
+    root = repo_root(source.parent.resolve())
     if root is not None:
         tried.append(root / path)
     for candidate in tried:
@@ -279,7 +264,7 @@ def _read_reference(t: Table) -> ReferenceSpec:
 
 
 #: ``[mpc] envelope_limit``: a slip angle (``envelope_slip_deg``) or the
-#: linear tyre's ``μ F_z / C`` of the MPC's own model (`predcomp.mpc.MpcConfig`).
+#: linear tyre's ``μ F_z / C`` of the MPC's own model (`predcomp.control.mpc.MpcConfig`).
 ENVELOPE_LIMITS = ("slip_angle", "linear_tyre")
 
 
@@ -342,7 +327,7 @@ def _read_estimator(t: Table, source: Path) -> EstimatorSpec:
         else:
             # the model must be readable and of the feature set the scenario feeds it,
             # here rather than when the first compensated run starts
-            from predcomp.estimators import load_model
+            from predcomp.learning.estimators import load_model
 
             try:
                 load_model(model_file, features)
@@ -354,8 +339,6 @@ def _read_estimator(t: Table, source: Path) -> EstimatorSpec:
 
 
 def _read_compensator(t: Table) -> CompensatorSpec:
-    from predcomp.compensator import DEFAULT_INJECTION_GAIN, DEFAULT_LIMIT_RAD, ESTIMATE_FLOOR_SCALE
-
     spec = CompensatorSpec(
         kind=t.choice("kind", COMPENSATORS, "p"),
         kp=t.number("kp", None, optional=True),
@@ -426,13 +409,13 @@ EGO_VCLASS = "passenger"
 
 def _travel_m(sc: Scenario, sumo_net, problems: list[str]) -> float | None:
     """How far the ego drives in ``duration_s`` at its cruise speed capped by the road's
-    curvature speed profile (`predcomp.course.speed_profile`, as the run slows), m.
+    curvature speed profile (`predcomp.road.course.speed_profile`, as the run slows), m.
 
     Capped at the route's end (more than the route's length means it is too short).
     None, with a problem added, when no lane-centre path can be built.
     """
-    from predcomp.course import CURVE_DECEL_MPS2, GRAVITY_MPS2, LAT_ACCEL_FRICTION_SHARE, speed_profile
-    from predcomp.road import lane_centre_path
+    from predcomp.road.course import CURVE_DECEL_MPS2, GRAVITY_MPS2, LAT_ACCEL_FRICTION_SHARE, speed_profile
+    from predcomp.road.road import lane_centre_path
 
     try:
         path = lane_centre_path(sumo_net, list(sc.ego.route), sc.ego.start_lane)
@@ -455,7 +438,7 @@ def model_feature_problems(sc: Scenario, models: dict[str, object]) -> list[str]
     """Problems of models given by path (``--model``) against ``[estimator] features``,
     in the words `load_model` uses for ``model_file``.
 
-    ``models`` maps each given path to its loaded `predcomp.estimators.EstimatorModel`.
+    ``models`` maps each given path to its loaded `predcomp.learning.estimators.EstimatorModel`.
     """
     wanted = sc.estimator.features
     return [f"{sc.source}: --model {path}: model was trained on feature set '{m.feature_set}', "
@@ -465,8 +448,8 @@ def model_feature_problems(sc: Scenario, models: dict[str, object]) -> list[str]
 
 def _check_against_net(sc: Scenario, problems: list[str]) -> None:
     """Route, lane and manoeuvre checks against the built net (sumolib, no SUMO)."""
-    from predcomp.reference import DoubleLaneChange
-    from predcomp.road import edge_info, read_net
+    from predcomp.road.reference import DoubleLaneChange
+    from predcomp.road.road import edge_info, read_net
 
     try:
         sumo_net = read_net(sc.net_file)
@@ -728,7 +711,7 @@ def scenario_problems(source: Path, data: dict) -> tuple[Scenario | None, list[s
     """Validate already-parsed TOML ``data`` as if read from ``source`` (net checks too).
 
     Returns the scenario (None on any problem) and the problems, each prefixed by
-    ``source``. Used by `predcomp.batch` to validate sweep points and traffic contexts.
+    ``source``. Used by `predcomp.experiments.batch` to validate sweep points and traffic contexts.
     """
     problems: list[str] = []
     scenario = _parse(Path(source), data, problems)
@@ -761,7 +744,7 @@ def load_scenario(path: str | Path) -> Scenario:
     return scenario
 
 
-#: Folders named so hold vehicle files (`predcomp.vehicle_file`), not scenarios: expanding
+#: Folders named so hold vehicle files (`predcomp.vehicle.vehicle_file`), not scenarios: expanding
 #: a folder skips them.
 VEHICLE_FOLDER = "vehicles"
 

@@ -187,3 +187,12 @@ class Table:
         for name in self._data:
             if name not in self._used:
                 self.problem(f"unknown key{did_you_mean(name, known)}", name)
+
+
+def repo_root(start: Path) -> Path | None:
+    """The nearest folder at or above ``start`` holding pyproject.toml or sumo_nets/: where
+    a configuration file's relative paths are looked up after its own folder."""
+    for folder in (start, *start.parents):
+        if (folder / "pyproject.toml").is_file() or (folder / "sumo_nets").is_dir():
+            return folder
+    return None

@@ -28,9 +28,9 @@ from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
 from vehiclemodels.vehicle_dynamics_mb import vehicle_dynamics_mb
 from vehiclemodels.vehicle_dynamics_std import vehicle_dynamics_std
 
-from predcomp.plant import ISTEER, IVX, IYAWRATE, Plant, SpeedController, initial_state
-from predcomp.tire import TyreParams
-from predcomp.vehicles import VehicleParams
+from predcomp.vehicle.plant import ISTEER, IVX, IYAWRATE, Plant, SpeedController, initial_state
+from predcomp.vehicle.tire import TyreParams
+from predcomp.vehicle.vehicles import VehicleParams
 
 G = 9.81  # both CommonRoad and predcomp use 9.81 m/s^2
 DT_S = 0.01  # control step: the steering command is held over it in every model
@@ -132,7 +132,7 @@ def make_plant(p, **kw) -> Plant:
 
 
 def _pi(v_target: float, vx: float, integral: float) -> float:
-    """The plant's PI law (predcomp.plant._deriv), unsaturated (never saturates here)."""
+    """The plant's PI law (predcomp.vehicle.plant._deriv), unsaturated (never saturates here)."""
     i_term = max(-SPEED_IMAX, min(SPEED_IMAX, SPEED_KI * integral))
     return SPEED_KP * (v_target - vx) + i_term
 

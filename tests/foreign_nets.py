@@ -14,7 +14,7 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from predcomp.nets import find_netconvert
+from predcomp.road.nets import find_netconvert
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Tests of predcomp.baselines against geometric identities and a kinematic model."""
+"""Tests of predcomp.control.baselines against geometric identities and a kinematic model."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from predcomp import vehicles
-from predcomp.baselines import DEFAULT_YAW_DAMPING_S, PurePursuit, Stanley, stanley_spectral_radius
-from predcomp.course import build_course
+from predcomp.control.baselines import DEFAULT_YAW_DAMPING_S, PurePursuit, Stanley, stanley_spectral_radius
 from predcomp.errors import UsageError
-from predcomp.mpc import HorizonReference, VehicleState
-from predcomp.road import ReferencePath
+from predcomp.road.course import HorizonReference, build_course
+from predcomp.road.road import ReferencePath
+from predcomp.vehicle import vehicles
+from predcomp.vehicle.state import VehicleState
 
 NP, DT = 25, 0.05
 

@@ -17,11 +17,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from predcomp import batch
-from predcomp.batch import execute_run, plan_batch, run_batch
 from predcomp.cli import main
-from predcomp.contexts import parse_context
 from predcomp.errors import ScenarioError, UsageError
+from predcomp.experiments import batch
+from predcomp.experiments.batch import execute_run, plan_batch, run_batch
+from predcomp.experiments.contexts import parse_context
 
 pytestmark = pytest.mark.sumo
 
@@ -229,7 +229,7 @@ def test_rerun_skips_finished_runs(plan, reference):
 
 _KILL_SCRIPT = """
 import sys, time
-from predcomp.batch import execute_run, plan_batch, run_batch
+from predcomp.experiments.batch import execute_run, plan_batch, run_batch
 
 def slow(spec):
     time.sleep(0.25)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from predcomp.bench import TARGETS, format_table
+from predcomp.experiments.bench import TARGETS, format_table
 
 pytestmark = pytest.mark.sumo
 
@@ -86,7 +86,7 @@ def test_table_is_printed_with_every_key(bench):
 
 
 def test_missing_cvxpy_is_a_null_with_a_reason(monkeypatch):
-    from predcomp import bench
+    from predcomp.experiments import bench
 
     monkeypatch.setitem(sys.modules, "cvxpy", None)  # import cvxpy now raises ImportError
     timing = bench.mpc_closed_loop(repeats=1, cvxpy_steps=2)

@@ -2,10 +2,8 @@
 
 from pathlib import Path
 
-import pytest
-
 from predcomp.cli import main
-from predcomp.cosim import Outcome, RunResult
+from predcomp.sim.cosim import Outcome, RunResult
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "tests" / "scenarios_broken" / "models"
@@ -63,7 +61,7 @@ def test_gui_without_a_display_exits_2_with_the_fix(monkeypatch, tmp_path, capsy
 def test_a_sumo_that_fails_to_start_exits_1(monkeypatch, tmp_path, capsys):
     import pandas as pd
 
-    import predcomp.cosim as cosim
+    import predcomp.sim.cosim as cosim
 
     def failed(*_args, **_kw):  # what run_scenario returns when SumoBridge.start raises
         outcome = Outcome("sumo_error", "SUMO (libsumo) failed to start: Process Error")

@@ -7,9 +7,9 @@ from types import SimpleNamespace
 
 import pytest
 
-import predcomp.batch as batch_mod
+import predcomp.experiments.batch as batch_mod
 from predcomp import cli
-from predcomp.batch import BatchProgress
+from predcomp.experiments.batch import BatchProgress
 
 
 def _progress(done: int, total: int, already: int = 0, failed: int = 0) -> BatchProgress:

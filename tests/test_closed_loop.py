@@ -1,9 +1,9 @@
 """Closed loop, no SUMO: the controller stacks steering the nonlinear plant through double lane changes.
 
-Everything runs through the co-simulation's own pieces — `predcomp.cosim.EgoDriver`
+Everything runs through the co-simulation's own pieces — `predcomp.sim.cosim.EgoDriver`
 (plant + controller stack + course, one call per control step) and a
-`predcomp.course.build_course` course: the paper's double-lane-change function
-(DESIGN.md §6, `predcomp.reference.DoubleLaneChange`) on a synthetic straight lane
+`predcomp.road.course.build_course` course: the paper's double-lane-change function
+(DESIGN.md §6, `predcomp.road.reference.DoubleLaneChange`) on a synthetic straight lane
 along +x. The "ideal" MPC uses the plant's own linearised parameters
 (`vehicles.bicycle_params`); the mismatched one shifts the CG 0.25 m forward and
 scales both cornering stiffnesses by 1.3 (paper §III-C).
@@ -22,14 +22,14 @@ import math
 import numpy as np
 import pytest
 
-from predcomp import vehicles
-from predcomp.bicycle import ModelMismatch
-from predcomp.controllers import make_controller
-from predcomp.cosim import EgoDriver
-from predcomp.course import build_course
-from predcomp.mpc import MpcConfig
-from predcomp.reference import DoubleLaneChange
-from predcomp.road import ReferencePath
+from predcomp.control.controllers import make_controller
+from predcomp.control.mpc import MpcConfig
+from predcomp.road.course import build_course
+from predcomp.road.reference import DoubleLaneChange
+from predcomp.road.road import ReferencePath
+from predcomp.sim.cosim import EgoDriver
+from predcomp.vehicle import vehicles
+from predcomp.vehicle.bicycle import ModelMismatch
 
 SPEED_MPS = 75.0 / 3.6
 DLC_START_M = 30.0  # X = 0 of the DLC, m along the straight lane; the CG starts at 0

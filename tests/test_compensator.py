@@ -11,15 +11,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from predcomp.bicycle import BicycleParams
-from predcomp.compensator import (FeedforwardCompensator, FeedforwardSettings, gate_weight, shrink_estimate,
-                                  injection, lateral_accel_gain, model_gain)
-from predcomp.cosim import TIMING_COLUMNS, make_driver
-from predcomp.elm import Standardiser
+from predcomp.control.compensator import (
+    FeedforwardCompensator,
+    FeedforwardSettings,
+    gate_weight,
+    injection,
+    lateral_accel_gain,
+    model_gain,
+    shrink_estimate,
+)
 from predcomp.errors import UsageError
-from predcomp.estimators import LinearRegressor, make_model
-from predcomp.features import FEATURE_SETS, TARGETS, trace_features
+from predcomp.learning.elm import Standardiser
+from predcomp.learning.estimators import LinearRegressor, make_model
+from predcomp.learning.features import FEATURE_SETS, TARGETS, trace_features
 from predcomp.scenario import load_scenario
+from predcomp.sim.cosim import TIMING_COLUMNS, make_driver
+from predcomp.vehicle.bicycle import BicycleParams
 
 REPO = Path(__file__).resolve().parents[1]
 HALF = REPO / "scenarios" / "paper_dlc_half_75kmh.toml"
@@ -196,14 +203,14 @@ def test_compensated_stack_without_model_is_a_usage_error():
 
 
 def _one_step_case():
-    from predcomp.controllers import make_controller
-    from predcomp.vehicles import bicycle_params
+    from predcomp.control.controllers import make_controller
+    from predcomp.vehicle.vehicles import bicycle_params
 
     sc = load_scenario(HALF)
     driver = make_driver(sc, "mpc")
     for _ in range(70):  # into the first lane change: lateral acceleration, curvature
         driver.step()
-    from predcomp.cosim import _state_of
+    from predcomp.sim.cosim import _state_of
 
     state = _state_of(driver.state)
     ref, _ = driver.course.horizon(state, driver.s_m, sc.mpc.horizon_steps, sc.control_period_s)
@@ -212,8 +219,8 @@ def _one_step_case():
 
 
 def test_qp_reference_is_the_mpc_own_prediction_and_model_reference_is_exact():
-    from predcomp.controllers import model_one_step
-    from predcomp.mpc import prediction_error
+    from predcomp.control.controllers import model_one_step
+    from predcomp.control.mpc import prediction_error
 
     driver, state, ref, ideal = _one_step_case()
     r = ideal.mpc.step(state, ref)
@@ -221,7 +228,7 @@ def test_qp_reference_is_the_mpc_own_prediction_and_model_reference_is_exact():
     assert np.allclose(prediction_error(qp, r.predicted_next), 0.0, atol=1e-12)
     exact = model_one_step(ideal.mpc, state, ref, r.steer_rad, "model")
     # independent reference: integrate the same linear model finely (RK4, 200 sub-steps)
-    from predcomp.mpc import continuous_model
+    from predcomp.control.mpc import continuous_model
 
     e_psi0 = (ref.heading_error_rad + math.pi) % (2 * math.pi) - math.pi
     Ac, Bc, Ec = continuous_model(ideal.mpc.params, state, lag=True, path_heading_error_rad=e_psi0,
@@ -241,13 +248,13 @@ def test_qp_reference_is_the_mpc_own_prediction_and_model_reference_is_exact():
 def test_euler_reference_error_is_its_truncation_and_the_exact_one_is_not():
     """The Euler step misses 0.5 T^2 a of the step; with the plant's true parameters
     the exact model step's lateral error is a fraction of it (the diagnosis)."""
-    from predcomp.controllers import error_components, model_one_step
+    from predcomp.control.controllers import error_components, model_one_step
 
     driver, state, ref, ideal = _one_step_case()
     r = ideal.mpc.step(state, ref)
     x0 = driver.state
     nxt = driver.plant.step(x0, r.steer_rad, state.vx_mps, 0.05)
-    from predcomp.cosim import _state_of
+    from predcomp.sim.cosim import _state_of
 
     actual = _state_of(nxt.state)
     e_qp = error_components(actual, model_one_step(ideal.mpc, state, ref, r.steer_rad, "qp"), ref)
@@ -259,7 +266,7 @@ def test_euler_reference_error_is_its_truncation_and_the_exact_one_is_not():
 
 
 def test_slip_gate_weight_and_utilisation():
-    from predcomp.compensator import SlipGate, slip_utilisation
+    from predcomp.control.compensator import SlipGate, slip_utilisation
 
     g = SlipGate(1.0, 1.5)
     assert g.weight(0.0) == 1.0 and g.weight(1.0) == 1.0 and g.weight(1.5) == 0.0
@@ -287,8 +294,8 @@ def test_qp_reference_is_the_mpc_own_prediction_at_walking_speed_too():
     # as the QP does, or the logged error mixes in a different linearisation
     import dataclasses
 
-    from predcomp.controllers import model_one_step
-    from predcomp.mpc import prediction_error
+    from predcomp.control.controllers import model_one_step
+    from predcomp.control.mpc import prediction_error
 
     _, state, ref, ideal = _one_step_case()
     slow = dataclasses.replace(state, vx_mps=2.0)
@@ -313,8 +320,8 @@ def test_residual_stack_injects_and_never_adds_to_the_command():
     assert np.abs(acting["steer_mpc_rad"] - base["steer_mpc_rad"]).max() > 1e-4  # the injection acts
     # a model file of the stack (an ELM that sees the steering angle) is accepted under "elm";
     # one without the steering angle (the paper's features) is not
-    from predcomp.controllers import make_controller
-    from predcomp.vehicles import bicycle_params
+    from predcomp.control.controllers import make_controller
+    from predcomp.vehicle.vehicles import bicycle_params
 
     model = bicycle_params(sc.ego.vehicle_params)
     stack = make_controller("mpc+elm-residual", model, sc.mismatch, sc.mpc,

@@ -1,4 +1,4 @@
-"""Tests of the traffic contexts' fitting to a road (predcomp.contexts) and of the
+"""Tests of the traffic contexts' fitting to a road (predcomp.experiments.contexts) and of the
 ``[traffic] flow_speed_ratio`` key: the lead_brake event placed before each road's
 characteristic part, stop-and-go instead of a stop, and the flows' speed ratios."""
 
@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predcomp.contexts import CONTEXTS, apply_context, feature_start_m, parse_context
 from predcomp.errors import ScenarioError
+from predcomp.experiments.contexts import CONTEXTS, apply_context, feature_start_m, parse_context
 from predcomp.scenario import load_scenario, scenario_problems
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,7 +87,7 @@ def test_bad_flow_speed_ratio_names_the_key(tmp_path, table, message):
 def test_lead_brake_keeps_the_ego_rolling_into_the_curve(name):
     # Issue 14: the braking-and-holding leader stopped the ego at t ~ 9 s for 77 % of the
     # run on these two roads. Now: at most 10 % below 1 m/s, and the curve is driven.
-    from predcomp.cosim import run_scenario
+    from predcomp.sim.cosim import run_scenario
 
     sc = _with_context(name, "lead_brake")
     result = run_scenario(sc, "mpc")

@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 
 from predcomp.cli import main
-from predcomp.cosim import TIMING_COLUMNS, TRACE_COLUMNS, run_scenario
-from predcomp.results import METRICS_FILE, TRACE_FILE, write_run
+from predcomp.experiments.results import METRICS_FILE, TRACE_FILE, write_run
 from predcomp.scenario import load_scenario
+from predcomp.sim.cosim import TIMING_COLUMNS, TRACE_COLUMNS, run_scenario
 
 pytestmark = pytest.mark.sumo
 REPO = Path(__file__).resolve().parents[1]
@@ -132,14 +132,14 @@ class _Obs:
 def _session(stall_time_s=10.0):
     from types import SimpleNamespace
 
-    from predcomp.cosim import EgoSession
+    from predcomp.sim.cosim import EgoSession
 
     # time_s: the trace clock the session quotes in reasons (the driver's)
     return EgoSession(None, SimpleNamespace(dt_s=0.1, time_s=0.0), stall_time_s=stall_time_s)
 
 
 def test_standing_without_a_leader_stalls_after_the_stated_time():
-    from predcomp.sumo_bridge import NO_NEIGHBOUR
+    from predcomp.sim.sumo_bridge import NO_NEIGHBOUR
 
     s = _session(stall_time_s=2.0)
     ended = [s._stall(_Obs(NO_NEIGHBOUR), 0.2) for _ in range(25)]
@@ -149,7 +149,7 @@ def test_standing_without_a_leader_stalls_after_the_stated_time():
 
 
 def test_waiting_behind_a_standing_leader_is_not_stalled():
-    from predcomp.sumo_bridge import Neighbour
+    from predcomp.sim.sumo_bridge import Neighbour
 
     s = _session(stall_time_s=1.0)
     queue = Neighbour("lead", 3.0, 0.0)
@@ -163,7 +163,7 @@ def test_waiting_behind_a_standing_leader_is_not_stalled():
 def test_speed_limited_by_names_the_binding_limit():
     from types import SimpleNamespace
 
-    from predcomp.cosim import EgoDriver
+    from predcomp.sim.cosim import EgoDriver
 
     course = SimpleNamespace(speed_limit_at=lambda s: 15.0, base_s=lambda s: s)
     me = SimpleNamespace(course=course, cruise_speed_mps=20.0, s_m=0.0)

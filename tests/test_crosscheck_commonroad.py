@@ -6,7 +6,7 @@ Althoff & Wuersching, "CommonRoad: Vehicle Models", 2020): the multi-body model
 axles with lateral compliance, tyre vertical stiffness, four wheels) and the
 single-track drift model ``vehicle_dynamics_std`` (STD), each with parameter sets 1
 (Ford Escort, front drive) and 2 (BMW 320i, rear drive); and the linear single-track
-model of `predcomp.vehicles.bicycle_params`. Helpers: ``tests/commonroad_reference.py``.
+model of `predcomp.vehicle.vehicles.bicycle_params`. Helpers: ``tests/commonroad_reference.py``.
 
 Matched (our plant <- CommonRoad): m, I_z (MB's yaw equation uses I_z alone), a, b,
 h_s as CG height (MB's pitch moment and STD's load transfer use h_s), tracks, R_w,
@@ -88,8 +88,8 @@ import pytest
 pytest.importorskip("vehiclemodels")
 import commonroad_reference as cr  # noqa: E402  (tests/ helper; needs vehiclemodels)
 
-from predcomp.plant import Plant, SpeedController  # noqa: E402
-from predcomp.vehicles import bicycle_params  # noqa: E402
+from predcomp.vehicle.plant import Plant, SpeedController  # noqa: E402
+from predcomp.vehicle.vehicles import bicycle_params  # noqa: E402
 
 SPEEDS = (20.0, 30.0)
 SETS = (1, 2)

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predcomp.drivable import DrivableSpan, drivable_span, footprint_overhang_m
-from predcomp.interaction import Box
-from predcomp.road import lane_centre_path, read_net
+from predcomp.road.drivable import DrivableSpan, drivable_span, footprint_overhang_m
+from predcomp.road.road import lane_centre_path, read_net
+from predcomp.sim.interaction import Box
 
 REPO = Path(__file__).resolve().parents[1]
 NET = REPO / "sumo_nets" / "motorway_straight" / "motorway_straight.net.xml"

@@ -5,11 +5,25 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from predcomp.elm import Standardiser, fit_elm, hidden_output, random_hidden_layer, ridge_path, ridge_solve
 from predcomp.errors import UsageError
-from predcomp.estimators import (BpSettings, fit_bp, fit_linear, load_estimators, load_model,
-                                 make_model, save_model)
-from predcomp.features import FEATURE_SETS, TARGETS
+from predcomp.learning.elm import (
+    Standardiser,
+    fit_elm,
+    hidden_output,
+    random_hidden_layer,
+    ridge_path,
+    ridge_solve,
+)
+from predcomp.learning.estimators import (
+    BpSettings,
+    fit_bp,
+    fit_linear,
+    load_estimators,
+    load_model,
+    make_model,
+    save_model,
+)
+from predcomp.learning.features import FEATURE_SETS, TARGETS
 
 
 def smooth_data(n, rng):

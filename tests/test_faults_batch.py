@@ -21,14 +21,14 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from predcomp import batch as batch_mod
-from predcomp import results as results_mod
-from predcomp import sumo_bridge as bridge_mod
-from predcomp.batch import execute_run, plan_batch, run_batch
 from predcomp.cli import main
-from predcomp.cosim import TIMING_COLUMNS, run_scenario
 from predcomp.errors import PredcompError
+from predcomp.experiments import batch as batch_mod
+from predcomp.experiments import results as results_mod
+from predcomp.experiments.batch import execute_run, plan_batch, run_batch
 from predcomp.scenario import load_scenario
+from predcomp.sim import sumo_bridge as bridge_mod
+from predcomp.sim.cosim import TIMING_COLUMNS, run_scenario
 
 pytestmark = pytest.mark.sumo
 
@@ -112,8 +112,8 @@ def test_worker_killed_mid_run_then_resume(plan, reference, tmp_path):
 _KILL_IN_WRITE = """
 import os, signal, sys
 from pathlib import Path
-from predcomp import results
-from predcomp.batch import plan_batch, run_batch
+from predcomp.experiments import results
+from predcomp.experiments.batch import plan_batch, run_batch
 
 target = sys.argv[3]
 orig = results.os.fdopen

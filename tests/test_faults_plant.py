@@ -18,10 +18,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from predcomp import controllers as controllers_mod
 from predcomp.cli import main
-from predcomp.cosim import run_scenario
+from predcomp.control import controllers as controllers_mod
 from predcomp.scenario import load_scenario
+from predcomp.sim.cosim import run_scenario
 
 pytestmark = pytest.mark.sumo
 

@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 from predcomp.cli import main
 from predcomp.errors import ScenarioError, UsageError
-from predcomp.estimators import load_model
+from predcomp.learning.estimators import load_model
 from predcomp.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -325,9 +325,9 @@ def test_scenario_naming_an_empty_model_file_is_a_usage_error(tmp_path, capsys):
 
 
 def _regenerate() -> None:
-    from predcomp.elm import Standardiser, fit_elm
-    from predcomp.estimators import make_model, save_model
-    from predcomp.features import FEATURE_SETS, TARGETS
+    from predcomp.learning.elm import Standardiser, fit_elm
+    from predcomp.learning.estimators import make_model, save_model
+    from predcomp.learning.features import FEATURE_SETS, TARGETS
 
     rng = np.random.default_rng(8)
     names = FEATURE_SETS["invariant"]

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predcomp import mpc as mpc_mod
-from predcomp import qp as qp_mod
-from predcomp.cosim import run_scenario
+from predcomp.control import mpc as mpc_mod
+from predcomp.control import qp as qp_mod
 from predcomp.scenario import load_scenario
+from predcomp.sim.cosim import run_scenario
 
 pytestmark = pytest.mark.sumo
 

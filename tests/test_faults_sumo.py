@@ -15,9 +15,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from predcomp import sumo_bridge as bridge_mod
-from predcomp.cosim import TIMING_COLUMNS, run_scenario
 from predcomp.scenario import load_scenario
+from predcomp.sim import sumo_bridge as bridge_mod
+from predcomp.sim.cosim import TIMING_COLUMNS, run_scenario
 
 pytestmark = pytest.mark.sumo
 

@@ -13,11 +13,18 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))  # tests/foreign_nets.py
 
 import foreign_nets as fn  # noqa: E402
+
 from predcomp.cli import main  # noqa: E402
-from predcomp.cosim import run_scenario  # noqa: E402
-from predcomp.road import (_concat_pieces, geometry_curvature_bound_1pm, is_junction_gap,  # noqa: E402
-                           lane_centre_path, read_net, route_lane_pieces)
+from predcomp.road.road import (  # noqa: E402
+    _concat_pieces,
+    geometry_curvature_bound_1pm,
+    is_junction_gap,
+    lane_centre_path,
+    read_net,
+    route_lane_pieces,
+)
 from predcomp.scenario import load_scenario  # noqa: E402
+from predcomp.sim.cosim import run_scenario  # noqa: E402
 
 pytestmark = pytest.mark.sumo
 
@@ -43,10 +50,10 @@ def corpus(tmp_path_factory) -> dict[str, fn.ForeignNet]:
 def elm_model(tmp_path_factory) -> Path:
     """An ELM on the invariant features, trained on two of the shipped training runs (a
     small stand-in for the evaluation's model: ~3 s instead of ~1 min)."""
-    from predcomp.estimators import save_model
-    from predcomp.reproduce import collect
+    from predcomp.experiments.runs import collect
+    from predcomp.learning.estimators import save_model
+    from predcomp.learning.training import TrainSettings, fit_final
     from predcomp.scenario import load_scenarios
-    from predcomp.training import TrainSettings, fit_final
 
     repo = Path(__file__).resolve().parents[1]
     runs = load_scenarios([str(repo / "scenarios/training/train_dlc_half_55kmh.toml"),
@@ -57,7 +64,7 @@ def elm_model(tmp_path_factory) -> Path:
 
 
 def drive_all(sc, model: Path) -> dict[str, dict]:
-    from predcomp.estimators import load_model
+    from predcomp.learning.estimators import load_model
 
     elm = {"elm": load_model(model)}
     return {c: run_scenario(sc, c, estimators=elm if c == "mpc+elm" else None).metrics for c in CONTROLLERS}
@@ -145,7 +152,7 @@ def test_zigzag_junction_raw_path_costs_speed_and_accuracy(corpus, tmp_path, mon
     # one makes the course slow for R 8.5 m (sqrt(0.5 g x 8.5) = 6.5 m/s) and tracks worse
     import functools
 
-    import predcomp.cosim as cosim
+    import predcomp.sim.cosim as cosim
 
     sc = load_scenario(fn.scenario_file(tmp_path, corpus["zigzag_junction"], 20.0))
     bounded = run_scenario(sc, "mpc")
@@ -205,8 +212,8 @@ import json, sys
 sys.path.insert(0, {tests!r})
 from pathlib import Path
 import foreign_nets as fn
-from predcomp.cosim import run_scenario
-from predcomp.estimators import load_model
+from predcomp.sim.cosim import run_scenario
+from predcomp.learning.estimators import load_model
 from predcomp.scenario import load_scenario
 elm = {{"elm": load_model({model!r})}}
 out = {{}}

@@ -1,4 +1,4 @@
-"""Tests for predcomp.geometry: closed-form segments against numerical integration and textbook series."""
+"""Tests for predcomp.road.geometry: closed-form segments against numerical integration and textbook series."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from predcomp.geometry import (
+from predcomp.road.geometry import (
     Arc,
     Clothoid,
     Line,

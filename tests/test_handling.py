@@ -1,4 +1,4 @@
-"""Tests of predcomp.handling: the presets' validation figures, against their ranges and theory."""
+"""Tests of predcomp.vehicle.handling: the presets' validation figures, against their ranges and theory."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from predcomp.handling import validate_vehicle, validation_markdown
-from predcomp.vehicles import GRAVITY_MPS2, PRESET_NAMES, bicycle_params, preset
+from predcomp.vehicle.handling import validate_vehicle, validation_markdown
+from predcomp.vehicle.vehicles import GRAVITY_MPS2, PRESET_NAMES, bicycle_params, preset
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

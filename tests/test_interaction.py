@@ -7,7 +7,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from predcomp.interaction import (
+from predcomp.sim.interaction import (
     B_SAFE_MPS2,
     Box,
     ConflictTracker,

@@ -1,4 +1,4 @@
-"""Tests of predcomp.loop_gain: the feedforward's loop gain on steering, against its mechanism."""
+"""Tests of predcomp.experiments.loop_gain: the feedforward's loop gain on steering, against its mechanism."""
 
 from __future__ import annotations
 
@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predcomp.bicycle import ModelMismatch
-from predcomp.elm import Standardiser
-from predcomp.estimators import LinearRegressor, make_model
-from predcomp.features import FEATURE_SETS, TARGETS
-from predcomp.loop_gain import by_lateral_acceleration, loop_gain_along
+from predcomp.experiments.loop_gain import by_lateral_acceleration, loop_gain_along
+from predcomp.learning.elm import Standardiser
+from predcomp.learning.estimators import LinearRegressor, make_model
+from predcomp.learning.features import FEATURE_SETS, TARGETS
 from predcomp.scenario import load_scenario
+from predcomp.vehicle.bicycle import ModelMismatch
 
 HALF = Path(__file__).resolve().parents[1] / "scenarios" / "paper_dlc_half_75kmh.toml"
 

@@ -7,9 +7,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from predcomp.cosim import TRACE_COLUMNS
-from predcomp.metrics import interaction_metrics, min_time_to_collision_s, tracking_metrics, value_at_station
-from predcomp.results import metrics_json, read_metrics, write_atomic, write_run
+from predcomp.experiments.results import metrics_json, read_metrics, write_atomic, write_run
+from predcomp.sim.cosim import TRACE_COLUMNS
+from predcomp.sim.metrics import (
+    interaction_metrics,
+    min_time_to_collision_s,
+    tracking_metrics,
+    value_at_station,
+)
 
 
 def synthetic_trace(n=101, dt=0.05) -> pd.DataFrame:

@@ -1,4 +1,4 @@
-"""Tests of predcomp.mpc against an independent simulation of the linear bicycle model.
+"""Tests of predcomp.control.mpc against an independent simulation of the linear bicycle model.
 
 The simulation below is written from the textbook equations (Rajamani 2012 §2.3,
 linear tyres, per-axle stiffness, first-order steering lag) and integrated with
@@ -15,22 +15,21 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from predcomp.bicycle import BicycleParams
-from predcomp.course import Course, build_course
-from predcomp.errors import UsageError
-from predcomp.road import ReferencePath
-from predcomp.mpc import (
-    HorizonReference,
+from predcomp.control.mpc import (
     MpcConfig,
     MpcResult,
     PathTrackingMpc,
     PredictionDisturbance,
-    VehicleState,
     continuous_model,
     discretise,
     lateral_prediction_error_m,
     prediction_error,
 )
+from predcomp.errors import UsageError
+from predcomp.road.course import Course, HorizonReference, build_course
+from predcomp.road.road import ReferencePath
+from predcomp.vehicle.bicycle import BicycleParams
+from predcomp.vehicle.state import VehicleState
 
 PARAMS = BicycleParams(1723.0, 4175.0, 1.232, 1.468, 133800.0, 125400.0, steer_lag_s=0.08)
 SPEED = 20.0
@@ -469,7 +468,7 @@ def test_plan_keeps_both_axles_inside_the_envelope_on_a_too_tight_circle(radius)
 def test_loose_envelope_rows_do_not_change_the_solution(monkeypatch):
     """Rows far from the envelope are left loose for OSQP's sake; if the solution violates one,
     every row is enforced and the QP solved again — so the result equals the fully enforced QP."""
-    import predcomp.mpc as mpc_mod
+    import predcomp.control.mpc as mpc_mod
 
     cfg = MpcConfig(steer_rate_max_radps=2.0, osqp_eps=1e-7, osqp_max_iter=20000)
     full_margin = _planned_slip(cfg, 40.0)[2]
@@ -591,8 +590,8 @@ def test_zoh_envelope_tracks_the_half_dlc_no_worse_than_euler():
     two fixes ZOH + envelope tracked with 0.074 m RMS against Euler + envelope's 0.018 m."""
     from pathlib import Path
 
-    from predcomp.cosim import make_driver
     from predcomp.scenario import load_scenario
+    from predcomp.sim.cosim import make_driver
 
     root = Path(__file__).resolve().parents[1]
     sc = load_scenario(root / "scenarios" / "paper_dlc_half_75kmh.toml")
@@ -614,7 +613,7 @@ def test_zoh_envelope_tracks_the_half_dlc_no_worse_than_euler():
 def test_exact_step_equals_the_formed_van_loan_exponential(vx_mps):
     """`_exact_step` (exponential action, used by `model_one_step`) against scipy's expm of
     `discretise` "zoh", from walking speed (|Ac T| >> 1: the step is split) to 160 km/h."""
-    from predcomp.mpc import _exact_step
+    from predcomp.control.mpc import _exact_step
 
     rng = np.random.default_rng(7)
     cfg = MpcConfig()
@@ -639,10 +638,10 @@ def test_exact_step_equals_the_formed_van_loan_exponential(vx_mps):
 def _dlc_trace(monkeypatch_full: bool, monkeypatch, vehicle: str = "d_class_sedan") -> tuple[np.ndarray, np.ndarray, int]:
     """(lateral error, steering) of the mismatched MPC on the half DLC at 60 km/h, and how
     many solves went to the QP without the envelope rows."""
-    from predcomp import vehicles
-    from predcomp.bicycle import ModelMismatch
-    from predcomp.controllers import make_controller
-    from predcomp.cosim import EgoDriver
+    from predcomp.control.controllers import make_controller
+    from predcomp.sim.cosim import EgoDriver
+    from predcomp.vehicle import vehicles
+    from predcomp.vehicle.bicycle import ModelMismatch
 
     veh = vehicles.preset(vehicle)
     cfg = MpcConfig()

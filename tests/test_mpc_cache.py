@@ -13,11 +13,12 @@ import math
 import numpy as np
 import pytest
 
-from predcomp.bicycle import BicycleParams
-from predcomp.controllers import model_one_step
+from predcomp.control.controllers import model_one_step
+from predcomp.control.mpc import MpcConfig, PathTrackingMpc, continuous_model, discretise
 from predcomp.errors import UsageError
-from predcomp.mpc import (HorizonReference, MpcConfig, PathTrackingMpc, VehicleState, continuous_model,
-                          discretise)
+from predcomp.road.course import HorizonReference
+from predcomp.vehicle.bicycle import BicycleParams
+from predcomp.vehicle.state import VehicleState
 
 PARAMS = BicycleParams(1723.0, 4175.0, 1.232, 1.468, 133800.0, 125400.0, steer_lag_s=0.08)
 

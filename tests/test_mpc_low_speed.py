@@ -3,7 +3,7 @@
 At 1.5 m/s the Euler-discretised lateral model had a pole 1 + T*lambda/vx far outside the
 unit circle; its powers over the horizon made the QP cost matrix ~1e32 and OSQP reported
 the problem non-convex (rural_sbend, lead_brake context). The speed floor of the slip
-terms (`predcomp.mpc.slip_speed_floor_mps`) keeps the model stable.
+terms (`predcomp.control.mpc.slip_speed_floor_mps`) keeps the model stable.
 """
 
 from __future__ import annotations
@@ -14,10 +14,11 @@ import math
 import numpy as np
 import pytest
 
-from predcomp.bicycle import BicycleParams
-from predcomp.course import build_course
-from predcomp.mpc import MpcConfig, PathTrackingMpc, VehicleState, continuous_model, slip_speed_floor_mps
-from predcomp.road import ReferencePath
+from predcomp.control.mpc import MpcConfig, PathTrackingMpc, continuous_model, slip_speed_floor_mps
+from predcomp.road.course import build_course
+from predcomp.road.road import ReferencePath
+from predcomp.vehicle.bicycle import BicycleParams
+from predcomp.vehicle.state import VehicleState
 
 PARAMS = BicycleParams(1723.0, 4175.0, 1.232, 1.468, 133800.0, 125400.0, steer_lag_s=0.08)
 # the batch's MPC model: cornering stiffness x 1.3 (scenario mismatch)

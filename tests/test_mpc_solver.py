@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predcomp import plant as plantmod
-from predcomp import vehicles
-from predcomp.bench import FIELDS, dlc_course
+from predcomp.control.mpc import MpcConfig, PathTrackingMpc
 from predcomp.errors import UsageError
-from predcomp.mpc import MpcConfig, PathTrackingMpc, VehicleState
+from predcomp.experiments.bench import FIELDS, dlc_course
 from predcomp.scenario import ScenarioError, load_scenario
+from predcomp.vehicle import plant as plantmod
+from predcomp.vehicle import vehicles
+from predcomp.vehicle.state import VehicleState
 
 REPO = Path(__file__).resolve().parents[1]
 SPEED = 75.0 / 3.6

@@ -1,4 +1,4 @@
-"""Tests for predcomp.netgen / predcomp.nets and the committed networks in sumo_nets/.
+"""Tests for predcomp.road.netgen / predcomp.road.nets and the committed networks in sumo_nets/.
 
 Tests marked ``sumo`` run netconvert or the sumo binary from the eclipse-sumo wheel.
 Regenerate the committed sources and nets with ``predcomp nets generate && predcomp nets build``.
@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predcomp import netgen, nets
 from predcomp.cli import main
 from predcomp.errors import NetBuildError, UsageError
-from predcomp.road import edge_info, lane_centre_path, read_net
+from predcomp.road import netgen, nets
+from predcomp.road.road import edge_info, lane_centre_path, read_net
 
 NETS = Path(__file__).resolve().parents[1] / "sumo_nets"
 NAMES = list(netgen.NETWORKS)

@@ -1,4 +1,4 @@
-"""Tests of predcomp.openloop manoeuvres and the `predcomp maneuver` / `vehicle` CLI."""
+"""Tests of predcomp.vehicle.openloop manoeuvres and the `predcomp maneuver` / `vehicle` CLI."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pandas as pd
 import pytest
 
 from predcomp.cli import main
-from predcomp.openloop import COLUMNS, MANEUVERS, constant_radius, ramp_steer, sine_steer, step_steer
-from predcomp.vehicles import PRESET_NAMES, preset
+from predcomp.vehicle.openloop import COLUMNS, MANEUVERS, constant_radius, ramp_steer, sine_steer, step_steer
+from predcomp.vehicle.vehicles import PRESET_NAMES, preset
 
 G = 9.81
 SEDAN = preset("d_class_sedan")

@@ -1,4 +1,4 @@
-"""Tests of predcomp.plant and predcomp.vehicles: physics against theory, numerics, guard."""
+"""Tests of predcomp.vehicle.plant and predcomp.vehicle.vehicles: physics against theory, numerics, guard."""
 
 from __future__ import annotations
 
@@ -8,13 +8,26 @@ import math
 import numpy as np
 import pytest
 
-from predcomp.bicycle import BicycleParams
 from predcomp.errors import UsageError
-from predcomp.plant import (
-    IALPHA, IKAPPA, IOMEGA, ISTEER, IVX, IVY, IX, IY, IYAW, IYAWRATE, N_STATE, OUTPUT_NAMES,
-    STATE_NAMES, Plant, initial_state,
+from predcomp.vehicle.bicycle import BicycleParams
+from predcomp.vehicle.plant import (
+    IALPHA,
+    IKAPPA,
+    IOMEGA,
+    ISTEER,
+    IVX,
+    IVY,
+    IX,
+    IY,
+    IYAW,
+    IYAWRATE,
+    N_STATE,
+    OUTPUT_NAMES,
+    STATE_NAMES,
+    Plant,
+    initial_state,
 )
-from predcomp.vehicles import PRESET_NAMES, bicycle_params, describe, preset
+from predcomp.vehicle.vehicles import PRESET_NAMES, bicycle_params, describe, preset
 
 SEDAN = preset("d_class_sedan")
 
@@ -59,7 +72,7 @@ def test_bicycle_params_are_the_tyre_slope_at_static_load():
     tyre = SEDAN.tyre
     assert tyre.cornering_stiffness_npr(tyre.nominal_load_n) == pytest.approx(21.92 * tyre.nominal_load_n, rel=1e-12)
     # slope of the tyre model itself (finite difference) at the static wheel load
-    from predcomp.tire import tyre_forces
+    from predcomp.vehicle.tire import tyre_forces
 
     bp = bicycle_params(SEDAN)
     assert bp.steer_lag_s == SEDAN.steer_lag_s
@@ -80,7 +93,7 @@ def test_linear_steady_yaw_rate_matches_the_bicycle_model(name):
 
     Measured -0.5 to -1.0 % (the plant's small lateral load transfer with load-degressive tyres).
     """
-    from predcomp.openloop import step_steer
+    from predcomp.vehicle.openloop import step_steer
 
     v = preset(name)
     bp = bicycle_params(v)
@@ -337,7 +350,7 @@ def test_guard_returns_last_finite_state_on_spin():
 
 def test_physical_spin_out_ends_with_a_reason():
     # the oversteer-prone preset, snow (mu = 0.3), 30 m/s, 0.2 rad sine steer: the rear lets go
-    from predcomp.openloop import sine_steer
+    from predcomp.vehicle.openloop import sine_steer
 
     df = sine_steer(preset("rwd_rear_biased"), 30.0, 0.2, freq_hz=0.5, mu=0.3)
     assert df.attrs["ok"] is False
@@ -362,7 +375,7 @@ def test_invalid_arguments():
 
 
 def test_front_bumper_position():
-    from predcomp.plant import front_bumper_xy
+    from predcomp.vehicle.plant import front_bumper_xy
 
     x = initial_state(SEDAN, 10.0, 5.0, math.pi / 2, 0.0)
     bx, by = front_bumper_xy(SEDAN, x)

@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 from predcomp.cli import main
-from predcomp.cosim import run_scenario
-from predcomp.nets import find_netconvert
+from predcomp.road.nets import find_netconvert
 from predcomp.scenario import load_scenario
+from predcomp.sim.cosim import run_scenario
 
 pytestmark = pytest.mark.sumo
 
@@ -91,8 +91,8 @@ USER_LOOP = """
 import json, sys
 import libsumo
 from pathlib import Path
-from predcomp.plugin import TakeOver
-from predcomp.sumo_bridge import sumo_binary
+from predcomp.sim.plugin import TakeOver
+from predcomp.sim.sumo_bridge import sumo_binary
 
 foreign, vehicle_id, max_steps, stop_on_outcome = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), sys.argv[4] == "1"
 libsumo.start([str(sumo_binary()), "-c", str(foreign / "foreign.sumocfg"), "--seed", "3",

@@ -1,4 +1,4 @@
-"""Tests of predcomp.qp: validation before update, status checks after solve."""
+"""Tests of predcomp.control.qp: validation before update, status checks after solve."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from predcomp.control.qp import QpDataError, QpSettings, QpSolver
 from predcomp.errors import UsageError
-from predcomp.qp import QpDataError, QpSettings, QpSolver
 
 
 @pytest.fixture(params=[True, False], ids=["binding", "public_api"])

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from predcomp.nets import find_netconvert
+from predcomp.road.nets import find_netconvert
 
 pytestmark = pytest.mark.sumo
 
@@ -75,8 +75,8 @@ def test_takeover_refuses_sumo_default_step_with_the_fix(tmp_path, monkeypatch):
     import libsumo
 
     from predcomp.errors import UsageError
-    from predcomp.plugin import TakeOver
-    from predcomp.sumo_bridge import sumo_binary
+    from predcomp.sim.plugin import TakeOver
+    from predcomp.sim.sumo_bridge import sumo_binary
 
     [toml] = readme_blocks("toml", "Plugin mode")
     city(tmp_path, toml)

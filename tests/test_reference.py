@@ -1,4 +1,4 @@
-"""Tests for predcomp.reference: the paper's DLC, the quintic lane change, and offset-curve geometry."""
+"""Tests for predcomp.road.reference: the paper's DLC, the quintic lane change, and offset-curve geometry."""
 
 from __future__ import annotations
 
@@ -11,15 +11,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from predcomp.geometry import Arc, Line, Pose, bend, build_chain
-from predcomp.reference import DoubleLaneChange, LaneChange, LateralOffset, NoOffset, apply_offset
-from predcomp.road import ReferencePath, lane_centre_path, read_net
+from predcomp.road.geometry import Arc, Line, Pose, bend, build_chain
+from predcomp.road.reference import DoubleLaneChange, LaneChange, LateralOffset, NoOffset, apply_offset
+from predcomp.road.road import ReferencePath, lane_centre_path, read_net
 
 NETS = Path(__file__).resolve().parents[1] / "sumo_nets"
 
 
 def paper_dlc(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """DESIGN.md §6, typed in again independently of predcomp.reference."""
+    """DESIGN.md §6, typed in again independently of predcomp.road.reference."""
     shape, dx1, dx2, dy1, dy2, xs1, xs2 = 2.4, 25.0, 21.95, 4.05, 5.7, 27.19, 56.46
     z1 = shape / dx1 * (x - xs1) - shape / 2
     z2 = shape / dx2 * (x - xs2) - shape / 2

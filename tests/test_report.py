@@ -14,7 +14,7 @@ import pytest
 
 from predcomp.cli import main
 from predcomp.errors import UsageError
-from predcomp.report import reduction_table, write_report
+from predcomp.experiments.report import reduction_table, write_report
 
 REPO = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -156,7 +156,7 @@ def test_missing_metrics_csv_is_a_usage_error(tmp_path, capsys):
 
 @pytest.mark.sumo
 def test_report_of_a_real_batch(tmp_path):
-    from predcomp.batch import plan_batch, run_batch
+    from predcomp.experiments.batch import plan_batch, run_batch
 
     scen = tmp_path / "paper_dlc_half_75kmh.toml"
     scen.write_text((REPO / "scenarios" / "paper_dlc_half_75kmh.toml").read_text()

@@ -1,4 +1,4 @@
-"""The report's figures (predcomp.report_figures): right content, and a report on bad input.
+"""The report's figures (predcomp.experiments.report_figures): right content, and a report on bad input.
 
 A synthetic batch folder (hand-made metrics.csv, traces and run.json with known numbers,
 three seeds, traffic contexts) checks what each figure draws: the dot plot's points are
@@ -16,9 +16,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from predcomp import report_figures as rf
-from predcomp import stats
-from predcomp.report import write_report
+from predcomp.experiments import report_figures as rf
+from predcomp.experiments import stats
+from predcomp.experiments.report import write_report
 
 REPO = Path(__file__).resolve().parents[1]
 NET = REPO / "sumo_nets" / "motorway_straight" / "motorway_straight.net.xml"

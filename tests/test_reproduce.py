@@ -4,17 +4,16 @@ import dataclasses
 import json
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 
 from predcomp.cli import main
-from predcomp.estimators import BpSettings
-from predcomp.features import RUN_COLUMNS, TARGETS
-from predcomp import robust
-from predcomp.regime import REGIME_CONTROLLERS
-from predcomp.reproduce import ReproduceSettings, reproduce
-from predcomp.training import TrainSettings
+from predcomp.experiments import robust
+from predcomp.experiments.regime import REGIME_CONTROLLERS
+from predcomp.experiments.reproduce import ReproduceSettings, reproduce
+from predcomp.learning.estimators import BpSettings
+from predcomp.learning.features import RUN_COLUMNS, TARGETS
+from predcomp.learning.training import TrainSettings
 
 pytestmark = pytest.mark.sumo
 
@@ -134,7 +133,7 @@ def test_cli_collect_train_run_with_model(folders, tmp_path, capsys):
     # two runs: each validation fold's fit never saw the other manoeuvre, so the model's
     # held-out residual (its noise floor) is larger than its estimates here (measured 0.80
     # mm against at most 0.66 mm): with the floor on, the compensation does not act
-    from predcomp.estimators import load_model
+    from predcomp.learning.estimators import load_model
 
     floor = load_model(model).meta["heldout_rmse"]["pred_err_lat_m"]
     assert trace["pred_err_hat_m"].abs().max() < floor
@@ -165,7 +164,7 @@ def test_run_without_or_with_a_wrong_model_exits_2(folders, tmp_path, capsys):
 
 def test_regime_map_refuses_a_test_run_point(folders):
     from predcomp.errors import UsageError
-    from predcomp.regime import regime_map
+    from predcomp.experiments.regime import regime_map
     from predcomp.scenario import load_scenario
 
     _, _, tests = folders
@@ -217,8 +216,8 @@ def _bracket(cell: str) -> tuple[float, float, float]:
 def test_readme_robust_table_holds_on_a_rerun():
     """The README's robust table is `reproduce`'s readme_table.md; a rerun of its half-DLC row
     (shipped training runs, 10 perturbations, mpc and mpc+elm) lands within the stated spread."""
-    from predcomp import robust
-    from predcomp.reproduce import collect
+    from predcomp.experiments import robust
+    from predcomp.experiments.runs import collect
     from predcomp.scenario import load_scenarios
 
     header, rows = _readme_robust_rows()
@@ -229,13 +228,13 @@ def test_readme_robust_table_holds_on_a_rerun():
     assert header == generated.splitlines()[0]
     assert set(rows) == {c.name for c in conditions}  # every condition is in the README
     half = next(c for c in conditions if c.name == "half_dlc_75kmh")
-    from predcomp.tuning import with_mpc
+    from predcomp.experiments.tuning import with_mpc
 
     settings = _readme_mpc_settings()
     tuned = settings["mpc"]
 
     def as_measured(sc):
-        from predcomp.reproduce import SELECTED
+        from predcomp.experiments.reproduce import SELECTED
 
         sc = with_mpc(sc, tuned)
         spec = dataclasses.replace(sc.compensator, **{**SELECTED, **settings["compensation"]})

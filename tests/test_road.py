@@ -1,4 +1,4 @@
-"""Tests for predcomp.road on the committed nets (sumolib only, no netconvert/SUMO needed)."""
+"""Tests for predcomp.road.road on the committed nets (sumolib only, no netconvert/SUMO needed)."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from predcomp import netgen
 from predcomp.errors import UsageError
-from predcomp.geometry import Arc, Line, Pose, build_chain
-from predcomp.road import (
+from predcomp.road import netgen
+from predcomp.road.geometry import Arc, Line, Pose, build_chain
+from predcomp.road.road import (
     ReferencePath,
     _concat_pieces,
     edge_info,

@@ -1,4 +1,4 @@
-"""Tests of predcomp.robust without SUMO: conditions, perturbations, paired summaries, targets."""
+"""Tests of predcomp.experiments.robust without SUMO: conditions, perturbations, paired summaries, targets."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from predcomp import robust
+from predcomp.experiments import robust
 from predcomp.scenario import load_scenario
 
 

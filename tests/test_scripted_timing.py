@@ -15,16 +15,16 @@ import math
 import numpy as np
 import pytest
 
-from predcomp import vehicles
-from predcomp.bicycle import ModelMismatch
-from predcomp.contexts import CONTEXTS, ContextNotApplicable, apply_context
-from predcomp.controllers import make_controller
-from predcomp.cosim import SCRIPTED_PREVIEW_MARGIN_S, EgoDriver
-from predcomp.course import build_course
-from predcomp.mpc import MpcConfig
-from predcomp.road import ReferencePath
-from predcomp.sumo_bridge import EgoObservation, Neighbour
-from predcomp.tactics import entry_gaps_ok
+from predcomp.control.controllers import make_controller
+from predcomp.control.mpc import MpcConfig
+from predcomp.experiments.contexts import CONTEXTS, ContextNotApplicable, apply_context
+from predcomp.road.course import build_course
+from predcomp.road.road import ReferencePath
+from predcomp.sim.cosim import SCRIPTED_PREVIEW_MARGIN_S, EgoDriver
+from predcomp.sim.sumo_bridge import EgoObservation, Neighbour
+from predcomp.sim.tactics import entry_gaps_ok
+from predcomp.vehicle import vehicles
+from predcomp.vehicle.bicycle import ModelMismatch
 
 NONE = Neighbour()
 
@@ -141,9 +141,8 @@ def test_ttc_trigger_starts_the_swerve_and_the_obstacle_is_not_followed_meanwhil
 
 
 def test_evasive_context_builds_a_forced_ttc_triggered_swerve():
-    from pathlib import Path
-
     import tomllib
+    from pathlib import Path
 
     from predcomp.scenario import load_scenario, scenario_problems
 
@@ -163,7 +162,7 @@ def test_evasive_context_builds_a_forced_ttc_triggered_swerve():
         assert built.reference.trigger_ttc_s == 2.5 and built.reference.gap_acceptance == "forced"
     single = root / "rural_sbend.toml"
     sc = load_scenario(single)
-    from predcomp.contexts import _lanes_of_first_edge
+    from predcomp.experiments.contexts import _lanes_of_first_edge
 
     assert _lanes_of_first_edge(sc) == 1  # no lane to swerve into
     with pytest.raises(ContextNotApplicable, match="evasive"):

@@ -1,4 +1,4 @@
-"""Paired statistics of a batch (predcomp.stats) on hand-made metrics tables."""
+"""Paired statistics of a batch (predcomp.experiments.stats) on hand-made metrics tables."""
 
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from predcomp import stats
+from predcomp.experiments import stats
 
 
 def _runs(rows: list[tuple]) -> pd.DataFrame:

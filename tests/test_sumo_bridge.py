@@ -1,4 +1,4 @@
-"""Tests of predcomp.sumo_bridge against real SUMO (libsumo and TraCI from the wheels).
+"""Tests of predcomp.sim.sumo_bridge against real SUMO (libsumo and TraCI from the wheels).
 
 The nets are built here with netconvert: a straight 2 km road of two 1 km edges
 (``e0``, ``e1``), three 3.75 m lanes, heading east. netconvert puts the lanes of a
@@ -22,7 +22,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from predcomp.errors import SumoError, UsageError
-from predcomp.sumo_bridge import (
+from predcomp.sim.sumo_bridge import (
     INVALID_DOUBLE_VALUE,
     SumoBridge,
     SumoOptions,
@@ -534,7 +534,7 @@ def test_off_road_and_arrival(net: Path) -> None:
 
 @pytest.mark.sumo
 def test_sumo_warnings_reach_logging(net: Path, caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.WARNING, logger="predcomp.sumo_bridge"):
+    with caplog.at_level(logging.WARNING, logger="predcomp.sim.sumo_bridge"):
         with SumoBridge.start(net) as sim:
             sim.add_ego("ego", ["e0", "e1"], 1, 100.0, 20.0, EGO_LEN, EGO_W)
             sim.push_ego(100.0, LANE_Y[1], 0.0, 20.0)
@@ -555,7 +555,7 @@ def test_gui_requires_traci(net: Path) -> None:
 @pytest.mark.sumo
 def test_gui_command_line_without_a_display() -> None:
     # sumo-gui cannot run headless here; check what would be launched
-    from predcomp.sumo_bridge import sumo_binary
+    from predcomp.sim.sumo_bridge import sumo_binary
 
     gui = sumo_binary(gui=True)
     assert gui.name.startswith("sumo-gui") and gui.is_file()
@@ -590,7 +590,7 @@ class _FakeApi:
 )  # fmt: skip
 def test_invalid_values_from_sumo_raise(bad: dict[int, object]) -> None:
     """INVALID_DOUBLE_VALUE / non-finite getter results become SumoError (fake backend)."""
-    from predcomp import sumo_bridge as sb
+    from predcomp.sim import sumo_bridge as sb
 
     bridge = sb.SumoBridge(_FakeApi(bad), "traci", ["sumo"], SumoOptions(), _token=sb._START_TOKEN)
     bridge._ego = sb._EgoState("ego", 4.6, 1.8, present=True)
@@ -601,7 +601,7 @@ def test_invalid_values_from_sumo_raise(bad: dict[int, object]) -> None:
 
 def test_bridge_module_imports_without_loading_sumo() -> None:
     code = (
-        "import sys, predcomp.sumo_bridge as b; "
+        "import sys, predcomp.sim.sumo_bridge as b; "
         "bad = [m for m in ('libsumo', 'traci') if m in sys.modules]; "
         "print(','.join(bad)); sys.exit(1 if bad else 0)"
     )

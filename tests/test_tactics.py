@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from predcomp.sumo_bridge import EgoObservation, Neighbour
-from predcomp.tactics import LEFT, RIGHT, STAY, OvertakePolicy, decide, gap_is_safe
+from predcomp.sim.sumo_bridge import EgoObservation, Neighbour
+from predcomp.sim.tactics import LEFT, RIGHT, STAY, OvertakePolicy, decide, gap_is_safe
 
 POLICY = OvertakePolicy()
 NONE = Neighbour()
@@ -57,9 +57,9 @@ def test_back_to_the_home_lane_once_the_right_lane_is_clear():
 def test_ego_overtakes_a_slow_truck_in_sumo(tmp_path):
     from dataclasses import replace
 
-    from predcomp.cosim import EGO_ID, EgoSession, make_driver
     from predcomp.scenario import load_scenario
-    from predcomp.sumo_bridge import SumoBridge, SumoOptions
+    from predcomp.sim.cosim import EGO_ID, EgoSession, make_driver
+    from predcomp.sim.sumo_bridge import SumoBridge, SumoOptions
 
     repo = Path(__file__).resolve().parents[1]
     sc = load_scenario(repo / "scenarios" / "motorway_curve.toml")

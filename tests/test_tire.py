@@ -1,4 +1,4 @@
-"""Tests of predcomp.tire: Magic Formula curves, combined slip, friction limit, slips."""
+"""Tests of predcomp.vehicle.tire: Magic Formula curves, combined slip, friction limit, slips."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from predcomp.tire import TyreParams, kinematic_slip, mf_shape, peak_argument, tyre_forces
+from predcomp.vehicle.tire import TyreParams, kinematic_slip, mf_shape, peak_argument, tyre_forces
 
 TYRE = TyreParams()
 
@@ -20,7 +20,7 @@ def _mf_reference(x, b, c, d, e):
 
 
 def _published_tyre() -> TyreParams:
-    from predcomp.vehicles import preset
+    from predcomp.vehicle.vehicles import preset
 
     return preset("d_class_sedan").tyre
 
@@ -148,7 +148,7 @@ def test_invalid_parameters_raise():
 
 def test_load_dependent_friction_and_long_stiffness_follow_pacejka():
     """Peaks D = mu p_D1 (1 + p_D2 dfz) Fz and K_x = Fz (p_Kx1 + p_Kx2 dfz) exp(p_Kx3 dfz) (Pacejka 2012 4.E13-15, 4.E23)."""
-    from predcomp.vehicles import preset
+    from predcomp.vehicle.vehicles import preset
 
     t = preset("d_class_sedan").tyre
     for fz in (0.5 * t.nominal_load_n, t.nominal_load_n, 1.6 * t.nominal_load_n):
@@ -167,7 +167,7 @@ def test_load_dependent_friction_and_long_stiffness_follow_pacejka():
 
 def test_published_tyre_peaks_within_passenger_car_slip_range():
     """Issue 12: passenger-car tyres peak at 4-8 deg; the presets' tyre does (measured 5.0-6.2 deg), the textbook's not."""
-    from predcomp.vehicles import PRESET_NAMES, preset
+    from predcomp.vehicle.vehicles import PRESET_NAMES, preset
 
     for name in PRESET_NAMES:
         v = preset(name)

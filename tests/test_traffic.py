@@ -1,7 +1,7 @@
-"""Tests of predcomp.traffic: demand planning (pure) and events / density in real SUMO.
+"""Tests of predcomp.sim.traffic: demand planning (pure) and events / density in real SUMO.
 
 The SUMO tests run the shipped scenarios in ``scenarios/traffic`` through
-`predcomp.cosim.run_scenario` with the "mpc" controller (durations shortened where the
+`predcomp.sim.cosim.run_scenario` with the "mpc" controller (durations shortened where the
 check allows) and look at what SUMO did: the event vehicles' own samples (captured by
 wrapping `plan_traffic`), the ego's trace and metrics, and SUMO's vehicle counts.
 """
@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from predcomp import traffic as traffic_mod
 from predcomp.errors import UsageError
-from predcomp.road import edge_info, read_net
+from predcomp.road.road import edge_info, read_net
 from predcomp.scenario import TrafficEvent, TrafficSpec, load_scenario
-from predcomp.traffic import (
+from predcomp.sim import traffic as traffic_mod
+from predcomp.sim.traffic import (
     DEFAULT_MIX,
     DemandParams,
     demand_routes,
@@ -226,7 +226,7 @@ def captured(monkeypatch):
 
 
 def _run(sc, seed=None):
-    from predcomp.cosim import run_scenario
+    from predcomp.sim.cosim import run_scenario
 
     return run_scenario(sc, "mpc", seed=seed)
 
@@ -331,7 +331,7 @@ def test_density_traffic_in_sumo_matches_flow(captured):
 
 @pytest.mark.sumo
 def test_same_seed_same_trace_other_seed_other_traffic():
-    from predcomp.cosim import TIMING_COLUMNS
+    from predcomp.sim.cosim import TIMING_COLUMNS
 
     sc = dataclasses.replace(load_scenario(SCEN / "motorway_dense.toml"), duration_s=6.0)
     a, b, c = _run(sc, seed=3), _run(sc, seed=3), _run(sc, seed=4)

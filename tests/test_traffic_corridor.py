@@ -7,9 +7,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from predcomp.nets import find_netconvert
-from predcomp.road import edge_info, read_net
-from predcomp.traffic import CORRIDOR_M, demand_routes, density_demand
+from predcomp.road.nets import find_netconvert
+from predcomp.road.road import edge_info, read_net
+from predcomp.sim.traffic import CORRIDOR_M, demand_routes, density_demand
 
 NODES = """<nodes>
   <node id="a" x="0" y="0"/> <node id="b" x="300" y="0"/> <node id="c" x="900" y="0"/>

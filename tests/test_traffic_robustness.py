@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_tactics import observation  # the one fake SUMO observation of the tests
 
-from predcomp.contexts import ContextNotApplicable, apply_context, parse_context
-from predcomp.plant import IVX, Plant
+from predcomp.experiments.contexts import ContextNotApplicable, apply_context, parse_context
 from predcomp.scenario import load_scenario, scenario_problems
-from predcomp.sumo_bridge import Neighbour
-from predcomp.tactics import (
+from predcomp.sim.sumo_bridge import Neighbour
+from predcomp.sim.tactics import (
     LEFT,
     RIGHT,
     STAY,
@@ -35,8 +35,8 @@ from predcomp.tactics import (
     room_ahead_m,
     safe_following_speed_mps,
 )
-from predcomp.vehicles import preset
-from test_tactics import observation  # the one fake SUMO observation of the tests
+from predcomp.vehicle.plant import IVX, Plant
+from predcomp.vehicle.vehicles import preset
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -185,8 +185,8 @@ def test_cut_in_is_not_staged_in_a_lane_the_dlc_enters():
 
 
 def test_lane_end_blend_of_the_onramp_is_one_lane_left():
-    from predcomp.cosim import course_for
-    from predcomp.course import lane_blend_offsets
+    from predcomp.road.course import lane_blend_offsets
+    from predcomp.sim.cosim import course_for
 
     sc = load_scenario(SCENARIOS / "motorway_onramp.toml")
     course, _ = course_for(sc, sc.ego.vehicle_params)
@@ -200,7 +200,7 @@ def test_lane_end_blend_of_the_onramp_is_one_lane_left():
 
 
 def _run(name: str, context: str, controller: str = "mpc", seed: int = 1, **top):
-    from predcomp.cosim import run_scenario
+    from predcomp.sim.cosim import run_scenario
 
     path, data = _context_data(name, context, seed, **top)
     sc, problems = scenario_problems(path, data)

@@ -8,10 +8,17 @@ import pytest
 
 from predcomp.cli import main
 from predcomp.errors import UsageError
-from predcomp.estimators import BpSettings, load_model
-from predcomp.features import FEATURE_SETS, PREVIOUS_COLUMNS, TARGETS, trace_features
-from predcomp.training import (TrainSettings, compare, dataset, fit_final, random_split,
-                               regression_metrics, run_split)
+from predcomp.learning.estimators import BpSettings, load_model
+from predcomp.learning.features import FEATURE_SETS, PREVIOUS_COLUMNS, TARGETS, trace_features
+from predcomp.learning.training import (
+    TrainSettings,
+    compare,
+    dataset,
+    fit_final,
+    random_split,
+    regression_metrics,
+    run_split,
+)
 
 FAST = TrainSettings(hidden_grid=(20, 40), c_grid=(1.0, 1e2, 1e4), folds=3,
                      bp=BpSettings(max_epochs=20, patience_epochs=5))

@@ -1,4 +1,4 @@
-"""Vehicle files (predcomp.vehicle_file): presets with overrides, validated like scenarios."""
+"""Vehicle files (predcomp.vehicle.vehicle_file): presets with overrides, validated like scenarios."""
 
 from __future__ import annotations
 
@@ -10,14 +10,21 @@ from pathlib import Path
 
 import pytest
 
-from predcomp import vehicle_file as vf
-from predcomp.batch import plan_batch
 from predcomp.cli import main
 from predcomp.errors import ScenarioError, UsageError, VehicleFileError
+from predcomp.experiments.batch import plan_batch
 from predcomp.scenario import load_scenario, load_scenarios, scenario_files
-from predcomp.tire import TyreParams
-from predcomp.vehicle_file import TYRE_BOUNDS, VEHICLE_BOUNDS, load_vehicle
-from predcomp.vehicles import DEFAULT_PRESET, PRESET_NAMES, VehicleParams, bicycle_params, describe, preset
+from predcomp.vehicle import vehicle_file as vf
+from predcomp.vehicle.tire import TyreParams
+from predcomp.vehicle.vehicle_file import TYRE_BOUNDS, VEHICLE_BOUNDS, load_vehicle
+from predcomp.vehicle.vehicles import (
+    DEFAULT_PRESET,
+    PRESET_NAMES,
+    VehicleParams,
+    bicycle_params,
+    describe,
+    preset,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "scenarios" / "vehicles" / "example_stiff_sedan.toml"
@@ -59,10 +66,10 @@ def _problems(path: Path) -> list[str]:
 def test_every_dataclass_field_has_a_bounds_entry():
     vehicle_fields = {f.name for f in dataclasses.fields(VehicleParams)}
     covered = set(VEHICLE_BOUNDS) | set(vf.VEHICLE_TEXT_KEYS) | set(vf.VEHICLE_TABLE_KEYS)
-    assert vehicle_fields - covered == set(), "add bounds to predcomp/vehicle_file.py VEHICLE_BOUNDS"
+    assert vehicle_fields - covered == set(), "add bounds to predcomp/vehicle/vehicle_file.py VEHICLE_BOUNDS"
     assert covered - vehicle_fields == set(), "bounds for a field VehicleParams no longer has"
     tyre_fields = {f.name for f in dataclasses.fields(TyreParams)}
-    assert tyre_fields - set(TYRE_BOUNDS) == set(), "add bounds to predcomp/vehicle_file.py TYRE_BOUNDS"
+    assert tyre_fields - set(TYRE_BOUNDS) == set(), "add bounds to predcomp/vehicle/vehicle_file.py TYRE_BOUNDS"
     assert set(TYRE_BOUNDS) - tyre_fields == set()
 
 
@@ -79,7 +86,7 @@ def test_a_field_without_bounds_is_refused_not_passed_unchecked(tmp_path, monkey
     f = tmp_path / "car.toml"
     f.write_text(f'base = "{BASE}"\nmass_kg = 1500\n')
     problems = _problems(f)
-    assert problems == [f"{f}: mass_kg: cannot be set from a vehicle file: predcomp.vehicle_file has "
+    assert problems == [f"{f}: mass_kg: cannot be set from a vehicle file: predcomp.vehicle.vehicle_file has "
                         f"no bounds for it (a bug; please report)"]
 
 
@@ -299,8 +306,8 @@ def test_batch_run_ids_change_when_the_vehicle_file_changes(tmp_path):
 
 
 def test_the_mpc_model_is_derived_from_the_resolved_vehicle(tmp_path):
-    from predcomp.bicycle import apply_mismatch
-    from predcomp.cosim import make_driver
+    from predcomp.sim.cosim import make_driver
+    from predcomp.vehicle.bicycle import apply_mismatch
 
     scen = tmp_path / "s.toml"
     scen.write_text(_scenario_text(str(EXAMPLE), extra="[mpc.mismatch]\ncornering_stiffness_scale = 1.3\n"))

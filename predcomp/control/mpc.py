@@ -1,0 +1,1205 @@
+"""Linear time-varying MPC for lateral path tracking (Jiang et al. §III-C), on DAQP or OSQP.
+
+This module owns the controller: the MPC's prediction model (the paper's 3-DOF
+bicycle with linear tyres and small angles, eq. (2), linearised at the current state
+every step with analytic Jacobians and discretised by Euler, as the paper does, or by
+exact zero-order hold), the Δu-augmented condensed QP (eqs. (4)–(6)) with soft steering
+bounds, the rate limit inside the QP and a soft tyre envelope (each axle's predicted
+slip angle within μFz/C, the slip at which the linear tyre asks the whole friction
+force — without it the MPC steers into rear-axle saturation near the limit and
+diverges), the fallback when the QP fails, and the MPC's
+own one-step prediction of the next vehicle state in the world frame — the quantity
+whose error ``e = actual - predicted`` the estimator learns. By default the model has a
+first-order steering-lag state (``model="lag"``) and is written in a path-aligned frame
+with curvature feed-forward (``frame="path"``), so any route geometry works; the
+paper's model as is (``model="paper"``) and its global-frame formulation
+(``frame="global"``, paths running roughly along +x) stay selectable for the paper
+reproduction. The QP is set up once in `predcomp.control.qp` and only its changed data (P, q,
+bounds, the envelope rows of A) are updated each step; its sparsity pattern never changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import struct
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numba
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from predcomp.control.qp import QP_SOLVERS, QpResult, QpSettings, QpSolver
+from predcomp.errors import UsageError
+from predcomp.road.course import HorizonReference
+from predcomp.vehicle.bicycle import BicycleParams
+from predcomp.vehicle.state import VehicleState
+from predcomp.vehicle.vehicles import GRAVITY_MPS2
+
+logger = logging.getLogger(__name__)
+
+# Index of each variable in the full model state z used to build every sub-model.
+# X, Y, PSI are deviations from the current world pose; EY, EPSI are path-frame errors.
+_X, _Y, _PSI, _EY, _EPSI, _VY, _R, _D = range(8)
+_NZ = 8
+_NW = 2  # exogenous inputs w = [1 (affine term of the linearisation), path curvature]
+# Envelope rows are enforced where the predicted (normalised) slip reaches this share of
+# the limit under no change or the previous plan; a solution that violates a loose row
+# beyond _ENVELOPE_MISS_TOL triggers one more solve with every row enforced.
+_ENVELOPE_MARGIN = 0.5
+_ENVELOPE_MISS_TOL = 1e-3
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """Tuning and structure of `PathTrackingMpc` (SI units).
+
+    Attributes
+    ----------
+    dt_s
+        Controller sample time T, s.
+    horizon_steps
+        Prediction horizon Np (steps).
+    control_horizon_steps
+        Control horizon Nc <= Np; Δu = 0 after it (the input is held).
+    q_lateral
+        Weight on the lateral output (path: lateral error e_y; global: Y), 1/m².
+    q_heading
+        Weight on the heading output (path: heading error; global: yaw), 1/rad².
+    r_steer_rate
+        Weight on each steering increment Δu (rad per step), 1/rad².
+    steer_max_rad
+        Bound on the MPC's steering output |u| (road-wheel angle), rad (soft, slack).
+    steer_rate_max_radps
+        Bound on |Δu| / T, rad/s (hard; Δu = 0 always satisfies it).
+    model
+        ``"lag"``: bicycle + first-order steering actuator (needs
+        ``BicycleParams.steer_lag_s > 0``); the input is the steering command.
+        ``"paper"``: the paper's model as is; the input is the road-wheel angle.
+    frame
+        ``"path"``: states (e_y, e_psi, vy, r[, δ]) w.r.t. the reference, curvature
+        feed-forward. ``"global"``: states (Y, yaw, vy, r[, δ]) as in the paper;
+        tracks the reference's y and heading, so only for paths roughly along +x.
+    discretisation
+        ``"euler"`` (paper: A = I + T A_c, B = T B_c) or ``"zoh"`` (exact, matrix
+        exponential; better conditioned at low speed). Under ZOH the path curvature of
+        each predicted step is its mean over the step, and the envelope checks the rear
+        axle from the second predicted step (see `PathTrackingMpc`).
+    slack_weight
+        Quadratic and linear weight of the steering-bound slack.
+    slip_envelope
+        Soft-bound the predicted slip angle of each axle over the horizon,
+        ``|alpha| <= alpha_max`` (`slip_limits_rad`): past it the tyre gives little more
+        force for more slip while the linear model promises it (near the limit an MPC
+        without the bound steers into rear-axle saturation and diverges). Front:
+        ``alpha_f = δ - (vy + a r)/vx``, rear: ``alpha_r = (b r - vy)/vx``
+        (Rajamani 2012 eq. 2.23-2.24); the handling envelope of Beal & Gerdes 2013
+        (IEEE TCST 21(4)) in slip-angle form.
+    friction_mu
+        Road friction the envelope assumes.
+    envelope_slip_deg
+        Slip angle limit of both axles on a μ = 1 road, deg; the limit is μ times it
+        (a Magic Formula tyre's force curve scales in slip with μ: ``B_y = K_y / (C_y μ
+        F_z)``). 3.0°: where a passenger-car tyre reaches 90 % of its peak force (the
+        published MF 6.1 205/60R15 set, Pacejka 2012 App. 3, at the presets' static
+        loads: 2.6-3.3°; its peak is at 5.0-6.2°). It does not depend on the model's
+        (mismatched) stiffness. The peak itself (5.5°) was measured too loose: 19 of 32
+        tuning combinations lost a training DLC and every paper-DLC run was unstable.
+        None: the linear tyre's ``μ F_z / C`` of the MPC's own model, predcomp's former
+        limit (1.35° on the default sedan's rear axle with the 1.3x stiffness mismatch,
+        binding from 0.4 g).
+    envelope_slack_weight
+        Quadratic and linear weight of each axle's envelope slack (one slack per axle,
+        shared by the horizon: the largest violation, in units of the limit, is
+        penalised).
+    envelope_stride_steps
+        Check the envelope at predicted steps 1, 1 + stride, 1 + 2 stride, ... and the
+        last (1 = every step; larger strides are cheaper, but the plan may then exceed
+        the envelope between the checked steps).
+    shift_warm_start
+        Warm-start OSQP from the previous solution shifted by one step (primal and
+        dual) instead of the unshifted previous iterate.
+    max_consecutive_failures
+        After this many consecutive QP failures the result status is ``"failed"``.
+    osqp_max_iter, osqp_eps
+        OSQP iteration limit and absolute = relative tolerance. 1e-4 (chosen on
+        near-limit validation manoeuvres, not the paper DLC): fewer max-iteration
+        failures than 1e-5; the first move then agrees with an interior-point solution
+        of the same QP to a few 1e-6 rad (p50) and ~1e-2 rad at worst near the limit
+        (`benchmarks/bench_mpc.py`).
+    min_speed_mps
+        Speed floor used in the tyre slip terms (1/vx) of the model, m/s.
+    qp_solver
+        QP backend (`predcomp.control.qp.QP_SOLVERS`). ``"daqp"`` (default): dense dual active
+        set, exact to its 1e-6 tolerance; in the closed loop on the paper DLC at 75 km/h
+        its step p99 was 0.17 ms against OSQP's 6.7 ms (OSQP's ADMM needs ~2300
+        iterations on slip-envelope steps) with the same tracking (`benchmarks/bench_mpc.py`).
+        ``"osqp"``: the former backend (``osqp_max_iter``, ``osqp_eps``); capping its
+        iterations to bound the step (400) doubled the paper-DLC RMS error, so it is kept
+        for comparison, not as a bounded controller. ``osqp_eps`` also scales the
+        wrapper's constraint check under DAQP.
+    daqp_max_iter
+        DAQP's limit on active-set changes per solve: the bound of the step. The
+        closed-loop DLCs needed at most 8 warm / 25 cold; at the limit the QP counts as
+        failed (`MpcResult.degraded`): the same QP without the envelope, then the
+        shifted previous plan.
+    """
+
+    dt_s: float = 0.05
+    horizon_steps: int = 25
+    control_horizon_steps: int = 10
+    q_lateral: float = 10.0
+    q_heading: float = 2.0
+    r_steer_rate: float = 50.0
+    steer_max_rad: float = 0.5
+    steer_rate_max_radps: float = 0.5
+    model: Literal["lag", "paper"] = "lag"
+    frame: Literal["path", "global"] = "path"
+    discretisation: Literal["euler", "zoh"] = "euler"
+    slack_weight: float = 1e5
+    slip_envelope: bool = True
+    friction_mu: float = 1.0
+    envelope_slip_deg: float | None = 3.0
+    envelope_slack_weight: float = 1e3
+    envelope_stride_steps: int = 1
+    shift_warm_start: bool = True
+    max_consecutive_failures: int = 10
+    osqp_max_iter: int = 4000
+    osqp_eps: float = 1e-4
+    min_speed_mps: float = 1.0
+    qp_solver: str = "daqp"
+    daqp_max_iter: int = 100
+
+    def __post_init__(self) -> None:
+        p: list[str] = []
+        if self.qp_solver not in QP_SOLVERS:
+            p.append(f"qp_solver must be one of {', '.join(QP_SOLVERS)}, got {self.qp_solver!r}")
+        if not self.dt_s > 0:
+            p.append(f"dt_s must be > 0, got {self.dt_s}")
+        if self.horizon_steps < 1:
+            p.append(f"horizon_steps must be >= 1, got {self.horizon_steps}")
+        if not 1 <= self.control_horizon_steps <= self.horizon_steps:
+            p.append(f"control_horizon_steps must be in [1, horizon_steps={self.horizon_steps}], "
+                     f"got {self.control_horizon_steps}")
+        for name in ("q_lateral", "q_heading", "r_steer_rate", "slack_weight", "envelope_slack_weight"):
+            if not getattr(self, name) >= 0:
+                p.append(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.r_steer_rate > 0:
+            p.append("r_steer_rate must be > 0 (keeps the QP strictly convex)")
+        for name in ("steer_max_rad", "steer_rate_max_radps", "min_speed_mps", "osqp_eps", "friction_mu"):
+            if not getattr(self, name) > 0:
+                p.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.model not in ("lag", "paper"):
+            p.append(f"model must be 'lag' or 'paper', got {self.model!r}")
+        if self.frame not in ("path", "global"):
+            p.append(f"frame must be 'path' or 'global', got {self.frame!r}")
+        if self.discretisation not in ("euler", "zoh"):
+            p.append(f"discretisation must be 'euler' or 'zoh', got {self.discretisation!r}")
+        if self.envelope_slip_deg is not None and not 0.0 < self.envelope_slip_deg < 30.0:
+            p.append(f"envelope_slip_deg must be in (0, 30), got {self.envelope_slip_deg}")
+        if self.envelope_stride_steps < 1:
+            p.append(f"envelope_stride_steps must be >= 1, got {self.envelope_stride_steps}")
+        if self.max_consecutive_failures < 1:
+            p.append(f"max_consecutive_failures must be >= 1, got {self.max_consecutive_failures}")
+        if self.osqp_max_iter < 1:
+            p.append(f"osqp_max_iter must be >= 1, got {self.osqp_max_iter}")
+        if self.daqp_max_iter < 1:
+            p.append(f"daqp_max_iter must be >= 1, got {self.daqp_max_iter}")
+        if p:
+            raise UsageError("MpcConfig: " + "; ".join(p))
+
+
+@dataclass(frozen=True)
+class PredictionDisturbance:
+    """Additive per-step disturbance on the MPC's one-step model (offset-free hook).
+
+    Added to every predicted step of the horizon and to `MpcResult.predicted_next`
+    (i.e. an estimate of ``actual - predicted`` per step). All zeros = no effect.
+
+    Attributes
+    ----------
+    lateral_m
+        Along the path normal at the current projection (left positive), m per step.
+    heading_rad, vy_mps, yaw_rate_radps
+        On yaw / heading error, lateral velocity and yaw rate, per step.
+    """
+
+    lateral_m: float = 0.0
+    heading_rad: float = 0.0
+    vy_mps: float = 0.0
+    yaw_rate_radps: float = 0.0
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    """One controller step.
+
+    Attributes
+    ----------
+    steer_rad
+        The MPC's output u_m, rad (lag model: steering command; paper model:
+        road-wheel angle). The MPC's own input memory is this value.
+    status
+        ``"solved"``, ``"fallback"`` (QP failed, fallback used) or ``"failed"``
+        (``max_consecutive_failures`` reached; the fallback is still applied —
+        the loop should turn this into a run outcome).
+    ok
+        True iff the QP solution was used this step.
+    reason
+        Why the QP was not used ("" when ok).
+    used_fallback
+        True iff the output came from the fallback.
+    consecutive_failures
+        Consecutive steps without a usable QP solution, including this one.
+    predicted_next
+        The MPC model's one-step prediction of the state after ``dt_s`` with
+        ``steer_rad`` applied, world frame (vx held constant).
+    build_s, solve_s, total_s
+        Time building the QP data, inside OSQP, and the whole step, s.
+    iterations
+        OSQP iterations.
+    qp_status
+        The QP wrapper's status string (``"solved"``, ``"max_iter_reached"``, ...,
+        ``"not_run"`` when the input was rejected before the QP).
+    du_sequence_rad
+        The optimal (or fallback) increments Δu over the control horizon, rad.
+    envelope_dropped
+        True when the QP with the slip envelope did not converge and the output is the
+        solution of the same QP without it (``ok`` stays True).
+    degraded
+        True when the output is not the solution of this step's full QP: the envelope
+        was dropped or the fallback (the previous plan shifted) was used. The share of
+        degraded steps is the price of the bounded step.
+    """
+
+    steer_rad: float
+    status: str
+    ok: bool
+    reason: str
+    used_fallback: bool
+    consecutive_failures: int
+    predicted_next: VehicleState
+    build_s: float
+    solve_s: float
+    total_s: float
+    iterations: int
+    qp_status: str = "solved"
+    du_sequence_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    envelope_dropped: bool = False
+    degraded: bool = False
+
+
+def lateral_prediction_error_m(actual: VehicleState, predicted: VehicleState, path_heading_rad: float) -> float:
+    """Signed lateral component of ``e = actual - predicted`` in the path frame, m.
+
+    Parameters
+    ----------
+    actual, predicted
+        The state reached and the MPC's prediction of it (world frame).
+    path_heading_rad
+        Path tangent direction at the point of interest, rad CCW from +x.
+
+    Returns
+    -------
+    float
+        Projection of the CG position error on the path's left normal
+        (``-sin h, cos h``): positive when the car ended up left of the prediction.
+    """
+    ex = actual.x_m - predicted.x_m
+    ey = actual.y_m - predicted.y_m
+    return -math.sin(path_heading_rad) * ex + math.cos(path_heading_rad) * ey
+
+
+def prediction_error(actual: VehicleState, predicted: VehicleState) -> np.ndarray:
+    """Full one-step predictive error ``actual - predicted`` (world frame).
+
+    Returns
+    -------
+    numpy.ndarray
+        (dx_m, dy_m, dyaw_rad wrapped to (-pi, pi], dvy_mps, dyaw_rate_radps).
+    """
+    dyaw = _wrap(actual.yaw_rad - predicted.yaw_rad)
+    return np.array([actual.x_m - predicted.x_m, actual.y_m - predicted.y_m, dyaw,
+                     actual.vy_mps - predicted.vy_mps, actual.yaw_rate_radps - predicted.yaw_rate_radps])
+
+
+def _wrap(angle):
+    """Wrap an angle (scalar or array), rad, to [-pi, pi)."""
+    if type(angle) is float:  # the per-step scalar: Python's % is numpy's mod, without its overhead
+        return (angle + math.pi) % (2.0 * math.pi) - math.pi
+    out = np.mod(np.asarray(angle, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
+    return float(out) if out.ndim == 0 else out
+
+
+@numba.njit(cache=True)
+def _model_kernel(m, iz, a, b, cf, cr, tau, lag, vx, vxt, yaw, vy0, ep0, ey0, kappa0):
+    """`continuous_model` on plain floats (compiled)."""
+    Ac = np.zeros((_NZ, _NZ))
+    Bc = np.zeros(_NZ)
+    Ec = np.zeros((_NZ, _NW))
+    s, c = math.sin(yaw), math.cos(yaw)
+    # World kinematics, paper eq. (2): dX = vx cos(yaw) - vy sin(yaw), dY = vx sin(yaw) + vy cos(yaw),
+    # linearised about (yaw, vy0); affine terms make the model exact at the point.
+    Ac[_X, _PSI] = -vx * s - vy0 * c
+    Ac[_X, _VY] = -s
+    Ec[_X, 0] = vx * c  # f0 - J z0 with the yaw deviation 0: (vx c - vy0 s) - (-s) vy0
+    Ac[_Y, _PSI] = vx * c - vy0 * s
+    Ac[_Y, _VY] = c
+    Ec[_Y, 0] = vx * s
+    Ac[_PSI, _R] = 1.0
+    # Path-frame kinematics (Rajamani 2012 §2.5, no small-angle on e_psi):
+    # de_y = vx sin(e_psi) + vy cos(e_psi);  de_psi = r - kappa * ds,
+    # ds = (vx cos e_psi - vy sin e_psi) / (1 - kappa e_y) frozen at the current state.
+    se, ce = math.sin(ep0), math.cos(ep0)
+    Ac[_EY, _EPSI] = vx * ce - vy0 * se
+    Ac[_EY, _VY] = ce
+    Ec[_EY, 0] = (vx * se + vy0 * ce) - Ac[_EY, _EPSI] * ep0 - ce * vy0
+    Ac[_EPSI, _R] = 1.0
+    denom = max(1.0 - kappa0 * ey0, 0.1)
+    Ec[_EPSI, 1] = -(vx * ce - vy0 * se) / denom
+    # Lateral dynamics, paper eq. (2) with per-axle stiffness (Cf = 2 C_cf) and small angles:
+    # m dvy = -m vx r + Cf (δ - (vy + a r)/vx) + Cr (b r - vy)/vx
+    # Iz dr = a Cf (δ - (vy + a r)/vx) - b Cr (b r - vy)/vx
+    Ac[_VY, _VY] = -(cf + cr) / (m * vxt)
+    Ac[_VY, _R] = -vx + (b * cr - a * cf) / (m * vxt)
+    Ac[_R, _VY] = (b * cr - a * cf) / (iz * vxt)
+    Ac[_R, _R] = -(a * a * cf + b * b * cr) / (iz * vxt)
+    if lag:
+        # first-order actuator: dδ = (u - δ) / tau
+        Ac[_VY, _D] = cf / m
+        Ac[_R, _D] = a * cf / iz
+        Ac[_D, _D] = -1.0 / tau
+        Bc[_D] = 1.0 / tau
+    else:
+        Bc[_VY] = cf / m
+        Bc[_R] = a * cf / iz
+    return Ac, Bc, Ec
+
+
+def continuous_model(
+    params: BicycleParams, state: VehicleState, *, lag: bool, path_heading_error_rad: float,
+    lateral_error_m: float, curvature0_1pm: float, min_speed_mps: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linearisation of the MPC model at the current state, continuous time.
+
+    The full state is z = (X, Y, yaw, e_y, e_psi, vy, r, δ) with X, Y, yaw as
+    deviations from the current pose; exogenous input w = (1, κ).
+    ``dz/dt ≈ Ac z + Bc u + Ec w`` (exact at the linearisation point).
+
+    Returns
+    -------
+    Ac (8, 8), Bc (8,), Ec (8, 2)
+        In SI units. Without ``lag`` the δ row is zero and u acts on vy, r directly.
+    """
+    m, iz = params.mass_kg, params.yaw_inertia_kgm2
+    a, b = params.cg_to_front_m, params.cg_to_rear_m
+    cf, cr = params.cornering_stiffness_front_npr, params.cornering_stiffness_rear_npr
+    vx = state.vx_mps
+    vxt = max(abs(vx), min_speed_mps)  # speed in the tyre slip terms (1/vx)
+    yaw, vy0 = state.yaw_rad, state.vy_mps
+    ep0 = path_heading_error_rad
+
+    ey0, kappa0 = lateral_error_m, curvature0_1pm
+    return _model_kernel(m, iz, a, b, cf, cr, params.steer_lag_s, lag, vx, vxt, yaw, vy0, ep0, ey0, kappa0)
+
+
+def slip_limits_rad(params: BicycleParams, config: MpcConfig) -> tuple[float, float]:
+    """(front, rear) slip angle limits of the envelope, rad (`MpcConfig.envelope_slip_deg`)."""
+    if config.envelope_slip_deg is not None:
+        limit = config.friction_mu * math.radians(config.envelope_slip_deg)
+        return limit, limit
+    # the linear tyre's |C alpha| <= mu Fz per axle, with the model's own loads and stiffness
+    fz_f = params.mass_kg * GRAVITY_MPS2 * params.cg_to_rear_m / params.wheelbase_m
+    fz_r = params.mass_kg * GRAVITY_MPS2 * params.cg_to_front_m / params.wheelbase_m
+    return (config.friction_mu * fz_f / params.cornering_stiffness_front_npr,
+            config.friction_mu * fz_r / params.cornering_stiffness_rear_npr)
+
+
+def slip_speed_floor_mps(params: BicycleParams, config: MpcConfig) -> float:
+    """Speed floor of the tyre slip terms (1/vx) the MPC's model uses, m/s.
+
+    ``config.min_speed_mps``, and with Euler discretisation at least the speed below
+    which Euler's model is unstable. The lateral block of the model is ``M / vx``
+    (``M = diag(1/m, 1/Iz) S``, S symmetric negative definite, so M has real negative
+    eigenvalues λ_i), and Euler maps a pole λ/vx to ``1 + T λ/vx``, outside the unit
+    circle below ``vx = T |λ_min| / 2``. The predicted states then grow like
+    ``|1 + T λ/vx|^Np`` over the horizon: at 1.5 m/s and T = 0.05 s the QP's cost
+    matrix reached 1e32 and lost positive semidefiniteness in floating point (OSQP
+    status non_cvx). At the floor the pole is -1 (bounded); above it the model is
+    unchanged. (The true pole ``exp(T λ/vx)`` tends to 0 at low speed; the floor only
+    keeps Euler's stand-in bounded, it does not make the low-speed model accurate.)
+    """
+    floor = float(config.min_speed_mps)
+    if config.discretisation != "euler":
+        return floor
+    m, iz = params.mass_kg, params.yaw_inertia_kgm2
+    a, b = params.cg_to_front_m, params.cg_to_rear_m
+    cf, cr = params.cornering_stiffness_front_npr, params.cornering_stiffness_rear_npr
+    # vx * (lateral block of _model_kernel), without the -vx kinematic term
+    M = np.array([[-(cf + cr) / m, (b * cr - a * cf) / m],
+                  [(b * cr - a * cf) / iz, -(a * a * cf + b * b * cr) / iz]])
+    lam_min = float(np.min(np.linalg.eigvals(M).real))
+    return max(floor, 0.5 * config.dt_s * abs(lam_min))
+
+
+@numba.njit(cache=True)
+def _euler(Ac, Bc, Ec, dt_s):
+    """Paper §III-C: A = I + T Ac, B = T Bc (and E = T Ec)."""
+    return np.eye(Ac.shape[0]) + dt_s * Ac, dt_s * Bc, dt_s * Ec
+
+
+def discretise(
+    Ac: np.ndarray, Bc: np.ndarray, Ec: np.ndarray, dt_s: float, method: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discretise ``dz = Ac z + Bc u + Ec w`` with u, w held over the step.
+
+    ``"euler"``: paper §III-C, A = I + T Ac, B = T Bc. ``"zoh"``: exact,
+    ``expm([[Ac, Bc, Ec], [0, 0, 0]] T)`` (Van Loan 1978).
+    """
+    n = Ac.shape[0]
+    if method == "euler":
+        return np.eye(n) + dt_s * Ac, dt_s * Bc, dt_s * Ec
+    k = 1 + Ec.shape[1]
+    return _zoh(Ac, Bc, Ec, dt_s, np.zeros((n + k, n + k)))
+
+
+def _zoh(Ac, Bc, Ec, dt_s, M):
+    """`discretise` ``"zoh"`` with the Van Loan matrix built in ``M`` ((n+1+nw) square,
+    zero below row n; overwritten)."""
+    n = Ac.shape[0]
+    M[:n, :n] = Ac
+    M[:n, n] = Bc
+    M[:n, n + 1:] = Ec
+    np.multiply(M, dt_s, out=M)  # the same products as M * dt_s, without a temporary
+    Md = scipy.linalg.expm(M)
+    return Md[:n, :n], Md[:n, n].copy(), Md[:n, n + 1:]
+
+
+@numba.njit(cache=True)
+def _exact_step(Ac, Bc, Ec, z0, u, w, dt_s, out):
+    """Exact solution after ``dt_s`` of ``dz = Ac z + Bc u + Ec w`` (u, w held) from z0, in ``out``.
+
+    The action of the Van Loan exponential of `discretise` ``"zoh"`` on (z0, u, w)
+    without forming it (Al-Mohy & Higham 2011 idea, plain form): the step is cut into
+    2^s pieces h with ``|Ac h|_inf <= 0.5`` and each is the Taylor series
+    ``z + sum_k h^k / k! Ac^(k-1) (Ac z + f)``, f = Bc u + Ec w, summed until a term
+    no longer changes the sum (roundoff level, like the Padé of scipy's expm).
+    """
+    n = Ac.shape[0]
+    f = np.empty(n)
+    norm = 0.0
+    for a in range(n):
+        acc = Bc[a] * u
+        row = 0.0
+        for c in range(w.shape[0]):
+            acc += Ec[a, c] * w[c]
+        for c in range(n):
+            row += abs(Ac[a, c])
+        f[a] = acc
+        norm = max(norm, row)
+    if not math.isfinite(norm) or norm * dt_s > 2.0 ** 19:  # not a vehicle model: no answer
+        out[:] = np.nan
+        return
+    pieces = 1
+    h = dt_s
+    while norm * h > 0.5:
+        h *= 0.5
+        pieces *= 2
+    z = z0.copy()
+    term = np.empty(n)
+    nxt = np.empty(n)
+    for _ in range(pieces):
+        for a in range(n):
+            acc = f[a]
+            for c in range(n):
+                acc += Ac[a, c] * z[c]
+            term[a] = h * acc
+            out[a] = z[a] + term[a]
+        for k in range(2, 60):
+            changed = False
+            for a in range(n):
+                acc = 0.0
+                for c in range(n):
+                    acc += Ac[a, c] * term[c]
+                nxt[a] = acc * h / k
+            for a in range(n):
+                term[a] = nxt[a]
+                new = out[a] + term[a]
+                if new != out[a]:
+                    changed = True
+                out[a] = new
+            if not changed:
+                break
+        for a in range(n):
+            z[a] = out[a]
+
+
+_KEY = struct.Struct("6d")  # exact (bitwise) key of a linearisation point, see PathTrackingMpc.discrete_model
+
+
+@numba.njit(cache=True)
+def _condense(At, Bt, xi0, Hh, y_ref, qbar, r_weight, nc, P_rows, P_cols, slack_w, Cc, q_out, Px_out,
+              Gc_out, fc_out):
+    """Condensed QP data of the Δu-augmented model (paper eq. (4)-(5)), in place.
+
+    Prediction ``xi_{i+1} = At xi_i + Bt Δu_i + Hh[i]`` (Δu_i = 0 for i >= nc), outputs
+    y_i = xi_i[0:2]. With Theta the Δu-to-output map and y_free the response to
+    ``xi0`` and Hh: ``P = Theta' Q Theta + R``, ``q = Theta' Q (y_free - y_ref)``.
+    The slack variables (indices >= nc) get ``P_ss = q_s = slack_w[s - nc]``. Writes
+    q_out and the upper triangle values Px_out in the order (P_rows, P_cols). For the
+    constrained outputs ``c_i = Cc xi_i`` it writes their Markov parameters
+    ``Gc_out[k] = Cc At^k Bt`` and free response ``fc_out[i] = Cc xi_free_{i+1}``.
+    """
+    np_ = Hh.shape[0]
+    n = At.shape[0]
+    nco = Cc.shape[0]
+    # M_k = C A^k (C = first two rows) and Cc A^k; G_k = M_k B (Markov parameters), k = 0..Np-1
+    M = np.zeros((2 + nco, n))
+    M[0, 0] = 1.0
+    M[1, 1] = 1.0
+    for o in range(nco):
+        for c in range(n):
+            M[2 + o, c] = Cc[o, c]
+    no = 2 + nco
+    G = np.zeros((np_, 2))
+    Mn = np.zeros((no, n))
+    for k in range(np_):
+        for o in range(no):
+            acc = 0.0
+            for c in range(n):
+                acc += M[o, c] * Bt[c]
+            if o < 2:
+                G[k, o] = acc
+            else:
+                Gc_out[k, o - 2] = acc
+        for o in range(no):
+            for c in range(n):
+                acc = 0.0
+                for e in range(n):
+                    acc += M[o, e] * At[e, c]
+                Mn[o, c] = acc
+        M, Mn = Mn, M
+    # free response and output error
+    err = np.zeros((np_, 2))
+    xf = xi0.copy()
+    xn = np.empty(n)
+    for i in range(np_):
+        for a in range(n):
+            acc = Hh[i, a]
+            for c in range(n):
+                acc += At[a, c] * xf[c]
+            xn[a] = acc
+        xf, xn = xn, xf
+        err[i, 0] = xf[0] - y_ref[i, 0]
+        err[i, 1] = xf[1] - y_ref[i, 1]
+        for o in range(nco):
+            acc = 0.0
+            for c in range(n):
+                acc += Cc[o, c] * xf[c]
+            fc_out[i, o] = acc
+    # Theta[i, o, j] = G[i - j, o] for j <= i  (output of step i+1)
+    Hq = np.zeros((nc, nc))
+    for j1 in range(nc):
+        acc_q = 0.0
+        for i in range(j1, np_):
+            for o in range(2):
+                acc_q += G[i - j1, o] * qbar[o] * err[i, o]
+        q_out[j1] = acc_q
+        for j2 in range(j1, nc):
+            acc = 0.0
+            for i in range(j2, np_):
+                for o in range(2):
+                    acc += G[i - j1, o] * qbar[o] * G[i - j2, o]
+            Hq[j1, j2] = acc
+        Hq[j1, j1] += r_weight
+    for k in range(slack_w.shape[0]):
+        q_out[nc + k] = slack_w[k]
+    for t in range(P_rows.shape[0]):
+        rr = P_rows[t]
+        cc = P_cols[t]
+        if rr >= nc:
+            Px_out[t] = slack_w[rr - nc] if rr == cc else 0.0
+        else:
+            Px_out[t] = Hq[rr, cc]
+
+
+@numba.njit(cache=True)
+def _assemble(Ad, Bd, Ed, z0, dz, kappa, idx, widx, u_prev, y_ref, qw, r_weight, nc, P_rows, P_cols,
+              slack_w, Cc, env_c, env_pos, env_k, env_eo, q_out, Px_out, Ax_out, Gc, fc, zw_out, bw_out):
+    """Select the QP sub-model from the full 8-state model, augment it with the previous
+    input (paper eq. (4)), condense it (`_condense`; Markov parameters ``Gc`` and free
+    response ``fc`` of the envelope outputs), write the envelope's entries of A into
+    ``Ax_out`` (entry t is ``Gc[env_k[t], env_eo[t]]`` at position ``env_pos[t]``), and
+    prepare the world-frame one-step prediction ``z_w(k+1) = zw_out + bw_out * u``
+    (all in place)."""
+    nx = idx.shape[0]
+    nxi = nx + 1
+    np_ = y_ref.shape[0]
+    At = np.zeros((nxi, nxi))
+    Bt = np.zeros(nxi)
+    xi0 = np.zeros(nxi)
+    Hh = np.zeros((np_, nxi))
+    for a in range(nx):
+        ia = idx[a]
+        for c in range(nx):
+            At[a, c] = Ad[ia, idx[c]]
+        At[a, nx] = Bd[ia]
+        Bt[a] = Bd[ia]
+        xi0[a] = z0[ia]
+        for k in range(np_):
+            # exogenous term h_k = E w_k + d, w_k = (1, kappa_k)
+            Hh[k, a] = Ed[ia, 0] + Ed[ia, 1] * kappa[k] + dz[ia]
+    At[nx, nx] = 1.0
+    Bt[nx] = 1.0
+    xi0[nx] = u_prev
+    if Cc.shape[0]:
+        # normalised slip angles of the QP state (.., vy, r[, δ], u_prev), Rajamani 2012 eq. 2.23-2.24:
+        # alpha_f = δ - (vy + a r)/vx (δ: lag state, or the held input u), alpha_r = (b r - vy)/vx;
+        # env_c = (a, b, vx, 1/limit_f, 1/limit_r, column of δ)
+        a_cg, b_cg, vxt, inv_f, inv_r = env_c[0], env_c[1], env_c[2], env_c[3], env_c[4]
+        Cc[0, 2], Cc[0, 3], Cc[0, int(env_c[5])] = -inv_f / vxt, -a_cg * inv_f / vxt, inv_f
+        Cc[1, 2], Cc[1, 3] = -inv_r / vxt, b_cg * inv_r / vxt
+    _condense(At, Bt, xi0, Hh, y_ref, qw, r_weight, nc, P_rows, P_cols, slack_w, Cc, q_out, Px_out, Gc, fc)
+    for t in range(env_pos.shape[0]):
+        Ax_out[env_pos[t]] = Gc[env_k[t], env_eo[t]]
+    for a in range(widx.shape[0]):
+        ia = widx[a]
+        acc = Ed[ia, 0] + Ed[ia, 1] * kappa[0] + dz[ia]
+        for c in range(widx.shape[0]):
+            acc += Ad[ia, widx[c]] * z0[widx[c]]
+        zw_out[a] = acc
+        bw_out[a] = Bd[ia]
+
+
+@numba.njit(cache=True)
+def _shift(prev, src, out):
+    """out[j] = prev[src[j]], or 0 where src[j] < 0 (the shifted warm start)."""
+    for j in range(src.shape[0]):
+        out[j] = prev[src[j]] if src[j] >= 0 else 0.0
+
+
+@numba.njit(cache=True)
+def _all_finite(a, b, c, d):
+    """True iff every entry of the four arrays is finite."""
+    for arr in (a, b, c, d):
+        for v in arr:
+            if not math.isfinite(v):
+                return False
+    return True
+
+
+@numba.njit(cache=True)
+def _envelope_value(Gc, fc, du, i, o):
+    """Envelope output o at predicted step i+1 for the increments du (condensed model)."""
+    acc = fc[i, o]
+    for j in range(min(i + 1, du.shape[0])):
+        acc += Gc[i - j, o] * du[j]
+    return acc
+
+
+@numba.njit(cache=True)
+def _envelope_bounds(Gc, fc, du_a, du_b, margin, step_mask, enabled, env_row, env_ri, env_ro, env_up, l_out, u_out):
+    """Bounds of the envelope rows ``-1 - s <= c <= 1 + s`` (normalised outputs).
+
+    A row pair (step i, output o) is enforced if ``enabled[o, i]`` is set on entry or
+    its value under either increment sequence (e.g. zero and the previous plan
+    shifted) reaches ``margin``; otherwise both bounds are infinite, which OSQP treats
+    as a loose row (minimal step size), so rows far from the envelope do not slow
+    its convergence. Writes ``enabled`` and the bounds; returns the count enforced.
+    """
+    np_ = fc.shape[0]
+    count = 0
+    for o in range(fc.shape[1]):
+        for i in range(np_):
+            if not step_mask[o, i]:
+                continue
+            if not enabled[o, i]:
+                va = abs(_envelope_value(Gc, fc, du_a, i, o))
+                vb = abs(_envelope_value(Gc, fc, du_b, i, o))
+                enabled[o, i] = 1 if max(va, vb) >= margin else 0
+            count += enabled[o, i]
+    for t in range(env_row.shape[0]):
+        o, i, r = env_ro[t], env_ri[t], env_row[t]
+        if env_up[t]:
+            l_out[r] = -np.inf
+            u_out[r] = 1.0 - fc[i, o] if enabled[o, i] else np.inf
+        else:
+            l_out[r] = -1.0 - fc[i, o] if enabled[o, i] else -np.inf
+            u_out[r] = np.inf
+    return count
+
+
+@numba.njit(cache=True)
+def _envelope_misses(Gc, fc, du, slack, tol, step_mask, enabled):
+    """Enable the loose row pairs that the solution ``du`` violates (``|c| > 1 + s + tol``,
+    s the axle's slack); returns how many were enabled."""
+    added = 0
+    for o in range(fc.shape[1]):
+        for i in range(fc.shape[0]):
+            if step_mask[o, i] and not enabled[o, i] and abs(_envelope_value(Gc, fc, du, i, o)) > 1.0 + slack[o] + tol:
+                enabled[o, i] = 1
+                added += 1
+    return added
+
+
+class PathTrackingMpc:
+    """LTV-MPC lateral path-tracking controller (paper §III-C) on DAQP or OSQP (`MpcConfig.qp_solver`).
+
+    Decision variables: z = (Δu_0 … Δu_{Nc-1}, s[, s_f, s_r]) with s >= 0 the slack of
+    the soft steering bounds and s_f, s_r >= 0 those of the slip envelope. Cost (paper
+    eq. (5)): ``Σ_{i=1..Np} |y_i - y_ref,i|²_Q + Σ_{j<Nc} R Δu_j² + ρ (s² + s)
+    + ρ_e Σ_axle (s_a²/2 + s_a)``; constraints (eq. (5)): ``|Δu_j| <= rate_max T``
+    (hard), ``u_min - s <= u_{-1} + Σ_{i<=j} Δu_i <= u_max + s``; ``u_{-1}`` is first
+    clamped into [u_min, u_max] so Δu = 0, s = 0 is always feasible. Envelope
+    (`MpcConfig.slip_envelope`): ``|alpha_a,i| / alpha_a,max <= 1 + s_a`` for both axles
+    at the checked predicted steps; rows whose predicted value stays below half the
+    limit are passed to OSQP as loose (infinite bounds) and all are enforced again if
+    the solution crosses one. If OSQP does not converge with the envelope, the same QP
+    without it is solved (`MpcResult.envelope_dropped`) before the fallback. With ZOH the
+    rear axle is checked from the second predicted step (its slip at t+T is the current
+    state's, O(T^2) and wrong-way in the input), and the exogenous curvature of each step
+    is the mean of the stations' (ZOH holds it over the step).
+
+    Parameters
+    ----------
+    model
+        The MPC's own (possibly mismatched) bicycle parameters.
+    config
+        Structure and tuning.
+
+    Raises
+    ------
+    UsageError
+        If ``model="lag"`` and ``model.steer_lag_s <= 0``.
+    """
+
+    def __init__(self, model: BicycleParams, config: MpcConfig | None = None) -> None:
+        self.params = model
+        self.config = cfg = config if config is not None else MpcConfig()
+        self._lag = cfg.model == "lag"
+        if self._lag and not model.steer_lag_s > 0:
+            raise UsageError(
+                f"MpcConfig.model='lag' needs BicycleParams.steer_lag_s > 0, got {model.steer_lag_s}; "
+                "use model='paper' for a model without actuator lag"
+            )
+        lateral = [_VY, _R] + ([_D] if self._lag else [])
+        self._qp_idx = np.array(([_EY, _EPSI] if cfg.frame == "path" else [_Y, _PSI]) + lateral)
+        self._world_idx = np.array([_X, _Y, _PSI] + lateral)
+        self._nx = nx = self._qp_idx.size
+        self._nxi = nxi = nx + 1  # augmented with the previous input (eq. (4))
+        np_, nc = cfg.horizon_steps, cfg.control_horizon_steps
+        self._du_max = cfg.steer_rate_max_radps * cfg.dt_s
+
+        # constant QP structure; variables (Δu_0..Δu_{Nc-1}, s_u[, s_f, s_r])
+        env = cfg.slip_envelope
+        nco = 2 if env else 0  # constrained outputs: front and rear axle slip angle
+        nv = nc + 1 + nco
+        # predicted steps the envelope is checked at: every envelope_stride_steps-th and the last
+        steps = sorted(set(range(0, np_, cfg.envelope_stride_steps)) | {np_ - 1})
+        ns = len(steps)
+        n_env_rows = 2 * nco * ns
+        m_rows = 3 * nc + 1 + n_env_rows + nco
+        L = np.tril(np.ones((nc, nc)))
+        A = np.zeros((m_rows, nv))
+        A[:nc, :nc] = np.eye(nc)
+        A[nc:2 * nc, :nc] = L
+        A[nc:2 * nc, nc] = -1.0
+        A[2 * nc:3 * nc, :nc] = L
+        A[2 * nc:3 * nc, nc] = 1.0
+        A[3 * nc, nc] = 1.0
+        r0 = 3 * nc + 1
+        env_row, env_ri, env_ro, env_up = [], [], [], []
+        for o in range(nco):
+            for kk, i in enumerate(steps):
+                for up in (1, 0):
+                    r = r0 + 2 * (o * ns + kk) + (1 - up)
+                    A[r, :min(i + 1, nc)] = 1.0  # placeholder: Theta_c values are set every step
+                    A[r, nc + 1 + o] = -1.0 if up else 1.0
+                    env_row.append(r)
+                    env_ri.append(i)
+                    env_ro.append(o)
+                    env_up.append(up)
+            A[r0 + n_env_rows + o, nc + 1 + o] = 1.0
+        P0 = np.eye(nv)
+        P0[:nc, :nc] = 1.0  # full upper pattern of the Δu block (values set every step)
+        P0[:nc, :nc] += np.eye(nc)
+        P_csc = sp.csc_matrix(np.triu(P0))
+        P_rows, P_cols = P_csc.nonzero()
+        order = np.lexsort((P_rows, P_cols))
+        self._P_rows, self._P_cols = P_rows[order], P_cols[order]
+        self._l = np.r_[np.full(nc, -self._du_max), np.full(nc, -np.inf), np.zeros(nc), 0.0,
+                        np.tile([-np.inf, 0.0], nco * ns), np.zeros(nco)]
+        self._u = np.r_[np.full(nc, self._du_max), np.zeros(nc), np.full(nc, np.inf), np.inf,
+                        np.tile([0.0, np.inf], nco * ns), np.full(nco, np.inf)]
+        self._slack_w = np.r_[cfg.slack_weight, np.full(nco, cfg.envelope_slack_weight)]
+        q0 = np.zeros(nv)
+        q0[nc:] = self._slack_w
+        A_csc = sp.csc_matrix(A)
+        qp_settings = QpSettings(max_iter=cfg.daqp_max_iter if cfg.qp_solver == "daqp" else cfg.osqp_max_iter,
+                                 eps_abs=cfg.osqp_eps, eps_rel=cfg.osqp_eps, solver=cfg.qp_solver)
+        self._qp = QpSolver(
+            P_csc, q0, A_csc, self._l, self._u,
+            qp_settings,
+        )
+        # the same QP without the envelope rows (constant A, a quarter of the rows: a far
+        # cheaper KKT factorisation), for the steps on which no envelope row can matter
+        self._m_rows = m_rows
+        self._keep_rows = np.r_[np.arange(r0), np.arange(r0 + n_env_rows, m_rows)]
+        self._qp_small = QpSolver(
+            P_csc, q0, sp.csc_matrix(A[self._keep_rows]), self._l[self._keep_rows], self._u[self._keep_rows],
+            qp_settings,
+        ) if nco else None
+        rows, cols = self._qp.P_pattern
+        if not (np.array_equal(rows, self._P_rows) and np.array_equal(cols, self._P_cols)):
+            raise RuntimeError("internal: P pattern order differs from the QP wrapper's")
+        # the envelope entries of A in the wrapper's Ax order: Theta_c[i, o, j] = Gc[i - j, o]
+        a_rows, a_cols = self._qp.A_pattern
+        row_i = np.full(m_rows, -1)
+        row_o = np.full(m_rows, -1)
+        row_i[env_row], row_o[env_row] = env_ri, env_ro
+        is_env = (row_i[a_rows] >= 0) & (a_cols < nc)
+        self._env_pos = np.flatnonzero(is_env)
+        self._env_k = (row_i[a_rows] - a_cols)[is_env]
+        self._env_eo = row_o[a_rows][is_env]
+        if np.any(self._env_k < 0):
+            raise RuntimeError("internal: envelope entry above the diagonal of Theta_c")
+        self._env_row, self._env_ri = np.array(env_row, dtype=np.int64), np.array(env_ri, dtype=np.int64)
+        self._env_ro, self._env_up = np.array(env_ro, dtype=np.int64), np.array(env_up, dtype=np.int64)
+        self._Ax_buf = A[a_rows, a_cols].astype(float)  # constant entries; envelope ones set per step
+        self._Cc = np.zeros((nco, nxi))
+        self._Gc = np.zeros((np_, nco))
+        self._fc = np.zeros((np_, nco))
+        self._enabled = np.zeros((nco, np_), dtype=np.int64)
+        self._step_mask = np.zeros((nco, np_), dtype=np.int64)  # checked (output, step) pairs
+        self._step_mask[:, steps] = 1
+        if nco and cfg.discretisation == "zoh":
+            # ZOH: the rear axle from the second predicted step. Its slip at t+T is the current
+            # state's: the input reaches it only through the lag and the tyre forces within the
+            # step, O(T^2) and the wrong way (initial response of (b r - vy)/vx to steering: -0.037
+            # of the limit per rad at 21 m/s). Past the limit (the plant's rear beyond the linear
+            # tyre's mu Fz/C) the exact slack penalty chased that row with a full-rate steering pulse
+            # away from the path: half DLC 75 km/h, mpc-ideal RMS 0.040 m (0.017 m without the row).
+            # Under Euler the row does not depend on the input at all (B = T Bc reaches vy, r one
+            # step later), so the shared slack just absorbs it.
+            self._step_mask[1, 0] = 0
+        self._zero_du = np.zeros(nc)
+        # shifted warm start: step k's variable / row j is step k-1's j+1 (last one zero)
+        x_src = np.r_[np.arange(1, nc), -1, np.arange(nc, nv)]
+        y_src = np.r_[np.arange(1, nc), -1, np.arange(nc + 1, 2 * nc), -1, np.arange(2 * nc + 1, 3 * nc), -1, 3 * nc]
+        for o in range(nco):  # envelope rows: one step later if the next step is checked too
+            blk = r0 + 2 * o * ns
+            y_src = (np.r_[y_src, np.arange(blk + 2, blk + 2 * ns), -1, -1] if cfg.envelope_stride_steps == 1
+                     else np.r_[y_src, np.arange(blk, blk + 2 * ns)])
+        y_src = np.r_[y_src, np.arange(r0 + n_env_rows, m_rows)]
+        self._x_src, self._y_src = x_src.astype(np.int64), y_src.astype(np.int64)
+        self._x0_buf, self._y0_buf = np.zeros(nv), np.zeros(m_rows)
+        self._x_prev: np.ndarray | None = None
+        self._y_prev: np.ndarray | None = None
+        self.slip_limits_rad = slip_limits_rad(model, cfg)
+        self._env_c = np.array([model.cg_to_front_m, model.cg_to_rear_m, 1.0, 1.0 / self.slip_limits_rad[0],
+                                1.0 / self.slip_limits_rad[1], nx - 1 if self._lag else nx], dtype=float)
+        self._q_buf = np.empty(nv)
+        self._Px_buf = np.empty(rows.size)
+        self._zw_buf = np.empty(self._world_idx.size)
+        self._bw_buf = np.empty(self._world_idx.size)
+        self._zero_dz = np.zeros(_NZ)
+        p = model
+        self._pvals = (float(p.mass_kg), float(p.yaw_inertia_kgm2), float(p.cg_to_front_m), float(p.cg_to_rear_m),
+                       float(p.cornering_stiffness_front_npr), float(p.cornering_stiffness_rear_npr),
+                       float(p.steer_lag_s) if self._lag else 1.0)
+        self._euler = cfg.discretisation == "euler"
+        self._vanloan = np.zeros((_NZ + 1 + _NW, _NZ + 1 + _NW))  # ZOH work matrix (_zoh)
+        self.slip_speed_floor_mps = slip_speed_floor_mps(model, cfg)
+        self._y_ref = np.zeros((np_, 2))
+        self._kappa_buf = np.empty(np_)  # ZOH: mean curvature of each predicted step, 1/m
+        self._qw = np.array([cfg.q_lateral, cfg.q_heading])
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the input memory, the stored Δu sequence and the failure count."""
+        self._u_prev: float | None = None
+        self._du_seq = np.zeros(self.config.control_horizon_steps)
+        self._fallback_left = 0
+        self._failures = 0
+        self._x_prev = self._y_prev = None
+        self._lin_key: bytes | None = None  # linearisation cache (discrete_model)
+        self._lin_cont: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._lin_disc: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def discrete_model(
+        self, state: VehicleState, *, path_heading_error_rad: float, lateral_error_m: float,
+        curvature0_1pm: float, method: str,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This MPC's linearised model at a state, discretised with ``method`` (`discretise`).
+
+        The same model as `continuous_model` with this MPC's parameters, lag flag and
+        slip-speed floor. The last linearisation point is cached (compared bitwise; `step`
+        fills it with its own), so asking again for the state `step` just used costs no
+        rebuild; the result is the same bit for bit either way.
+
+        Parameters
+        ----------
+        state
+            Current ego state (vx_mps, yaw_rad, vy_mps are used).
+        path_heading_error_rad, lateral_error_m, curvature0_1pm
+            Path-frame linearisation point: heading error (rad, wrapped), lateral
+            error (m), curvature at the current station (1/m).
+        method
+            ``"euler"`` or ``"zoh"``.
+
+        Returns
+        -------
+        Ad (8, 8), Bd (8,), Ed (8, 2)
+            Shared with the cache: do not modify.
+        """
+        if method not in ("euler", "zoh"):
+            raise UsageError(f"discretisation must be 'euler' or 'zoh', got {method!r}")
+        self.linearisation(state, path_heading_error_rad=path_heading_error_rad,
+                           lateral_error_m=lateral_error_m, curvature0_1pm=curvature0_1pm)
+        disc = self._lin_disc.get(method)
+        if disc is None:
+            Ac, Bc, Ec = self._lin_cont
+            if method == "euler":
+                disc = _euler(Ac, Bc, Ec, self.config.dt_s)
+            else:
+                disc = _zoh(Ac, Bc, Ec, self.config.dt_s, self._vanloan)
+            self._lin_disc[method] = disc
+        return disc
+
+    def linearisation(
+        self, state: VehicleState, *, path_heading_error_rad: float, lateral_error_m: float,
+        curvature0_1pm: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This MPC's continuous linearised model (Ac, Bc, Ec) at a state (`continuous_model`
+        with its parameters, lag flag and slip-speed floor), cached like `discrete_model`.
+
+        Shared with the cache: do not modify.
+        """
+        vx = state.vx_mps
+        key = _KEY.pack(vx, state.yaw_rad, state.vy_mps, path_heading_error_rad, lateral_error_m,
+                        curvature0_1pm)
+        if key != self._lin_key:
+            self._lin_cont = _model_kernel(
+                *self._pvals, self._lag, vx, max(abs(vx), self.slip_speed_floor_mps), state.yaw_rad,
+                state.vy_mps, path_heading_error_rad, lateral_error_m, curvature0_1pm,
+            )
+            self._lin_key = key
+            self._lin_disc = {}
+        return self._lin_cont
+
+    @property
+    def previous_input_rad(self) -> float | None:
+        """The MPC's input memory u_m(t-1) (its own output), rad; None after reset."""
+        return self._u_prev
+
+    def _check_inputs(self, state: VehicleState, ref: HorizonReference) -> str:
+        if ref.size != self.config.horizon_steps + 1:
+            raise UsageError(
+                f"HorizonReference has {ref.size} samples, the MPC needs horizon_steps+1 = "
+                f"{self.config.horizon_steps + 1}"
+            )
+        # fast path: a sum is finite iff every term is (barring overflow, which is flagged too)
+        total = (state.x_m + state.y_m + state.yaw_rad + state.vx_mps + state.vy_mps + state.yaw_rate_radps
+                 + state.steer_rad + ref.lateral_error_m + ref.heading_error_rad)
+        if math.isfinite(total) and _all_finite(ref.x_m, ref.y_m, ref.heading_rad, ref.curvature_1pm):
+            return ""
+        bad = [f"state.{k}" for k, v in vars(state).items() if not math.isfinite(v)]
+        for name in ("lateral_error_m", "heading_error_rad"):
+            if not math.isfinite(getattr(ref, name)):
+                bad.append(f"ref.{name}")
+        for name in ("x_m", "y_m", "heading_rad", "curvature_1pm"):
+            if not np.all(np.isfinite(getattr(ref, name))):
+                bad.append(f"ref.{name}")
+        return "non-finite input: " + (", ".join(bad) if bad else "overflow")
+
+    def step(
+        self, state: VehicleState, ref: HorizonReference, disturbance: PredictionDisturbance | None = None
+    ) -> MpcResult:
+        """Compute the steering output for the current state.
+
+        Parameters
+        ----------
+        state
+            Current ego state (world frame, CG; ``steer_rad`` = actual road-wheel angle).
+        ref
+            The reference sampled at the Np+1 predicted stations.
+        disturbance
+            Optional additive per-step model disturbance (see `PredictionDisturbance`).
+
+        Returns
+        -------
+        MpcResult
+            Never raises for numerical trouble (non-finite inputs, solver failures):
+            those give the fallback and a status.
+
+        Raises
+        ------
+        UsageError
+            If ``ref`` does not have ``horizon_steps + 1`` samples.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        nc = cfg.control_horizon_steps
+        umax = cfg.steer_max_rad
+        problem = self._check_inputs(state, ref)
+        u_prev_raw = self._u_prev if self._u_prev is not None else state.steer_rad
+        if not math.isfinite(u_prev_raw):
+            u_prev_raw = 0.0
+        u_prev = min(max(u_prev_raw, -umax), umax)  # clamp into the feasible set
+        qp_res: QpResult | None = None
+        envelope_dropped = False
+        build_s = 0.0
+        zw = bw = None
+        if not problem:
+            h0 = float(ref.heading_rad[0])
+            e_psi0 = (ref.heading_error_rad + math.pi) % (2.0 * math.pi) - math.pi
+            vx = state.vx_mps
+            Ad, Bd, Ed = self.discrete_model(state, path_heading_error_rad=e_psi0,
+                                             lateral_error_m=ref.lateral_error_m,
+                                             curvature0_1pm=float(ref.curvature_1pm[0]), method=cfg.discretisation)
+            if self._euler:
+                kappa = ref.curvature_1pm  # Euler: w_k = w(t_k), the step's start (left rectangle)
+            else:
+                # ZOH holds w over the step, so w_k must be the step's mean, not its start: the
+                # curvature between stations k and k+1 (trapezoid). With kappa_k the predicted path
+                # heading lagged half a step, and e_y over the horizon was off by 0.15 m on the
+                # half DLC at 75 km/h (0.004 m with the mean), against the exact linear model.
+                kappa = self._kappa_buf
+                np.add(ref.curvature_1pm[:-1], ref.curvature_1pm[1:], out=kappa)
+                kappa *= 0.5
+            z0 = np.array([0.0, 0.0, 0.0, ref.lateral_error_m, e_psi0, state.vy_mps,
+                           state.yaw_rate_radps, state.steer_rad])
+            dz = self._disturbance_vector(disturbance, h0)
+            y_ref = self._y_ref  # path frame: the reference is the path itself (zeros)
+            if cfg.frame == "global":
+                y_ref[:, 0] = ref.y_m[1:] - state.y_m
+                y_ref[:, 1] = _wrap(ref.heading_rad[1:] - state.yaw_rad)
+            q, Px, Ax, zw, bw = self._q_buf, self._Px_buf, self._Ax_buf, self._zw_buf, self._bw_buf
+            l, u = self._l, self._u
+            Cc, Gc, fc = self._Cc, self._Gc, self._fc
+            env_c = self._env_c
+            env_c[2] = max(abs(vx), self.slip_speed_floor_mps)
+            _assemble(Ad, Bd, Ed, z0, dz, kappa, self._qp_idx, self._world_idx, u_prev, y_ref,
+                      self._qw, cfg.r_steer_rate, nc, self._P_rows, self._P_cols, self._slack_w, Cc, env_c,
+                      self._env_pos, self._env_k, self._env_eo, q, Px, Ax, Gc, fc, zw, bw)
+            u[nc:2 * nc] = umax - u_prev
+            l[2 * nc:3 * nc] = -umax - u_prev
+            x0 = y0 = None
+            if cfg.shift_warm_start and self._x_prev is not None and self._y_prev is not None:
+                x0, y0 = self._x0_buf, self._y0_buf
+                _shift(self._x_prev, self._x_src, x0)
+                _shift(self._y_prev, self._y_src, y0)
+            if Cc.shape[0]:
+                du_plan = x0[:nc] if x0 is not None else self._zero_du
+                self._enabled[:] = 0
+                _envelope_bounds(Gc, fc, self._zero_du, du_plan, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
+                                 self._env_row, self._env_ri, self._env_ro, self._env_up, l, u)
+            build_s = time.perf_counter() - t0
+            small = bool(Cc.shape[0]) and not self._enabled.any()
+            if small:  # no envelope row can matter from here: the same optimum without them
+                qp_res = self._solve_without_envelope(q, l, u, Px, x0, y0)
+            else:
+                qp_res = self._qp.solve(q=q, l=l, u=u, Px=Px, Ax=Ax if Cc.shape[0] else None, x0=x0, y0=y0)
+            if Cc.shape[0] and qp_res.ok and _envelope_misses(
+                    Gc, fc, qp_res.x[:nc], qp_res.x[nc + 1:], _ENVELOPE_MISS_TOL, self._step_mask, self._enabled):
+                # a loose row turned out to matter: enforce every checked row (the full problem)
+                # and solve again from here
+                self._enabled[:] = self._step_mask
+                _envelope_bounds(Gc, fc, self._zero_du, self._zero_du, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
+                                 self._env_row, self._env_ri, self._env_ro, self._env_up, l, u)
+                first = qp_res
+                if small:  # the full QP has not seen this step's cost and model yet
+                    qp_res = self._qp.solve(q=q, l=l, u=u, Px=Px, Ax=Ax, x0=first.x, y0=first.y)
+                else:
+                    qp_res = self._qp.solve(l=l, u=u, x0=first.x, y0=first.y)
+                qp_res = dataclasses.replace(qp_res, solve_s=qp_res.solve_s + first.solve_s,
+                                             iterations=qp_res.iterations + first.iterations)
+            if Cc.shape[0] and not qp_res.ok and qp_res.status != "invalid_data":
+                # OSQP can stall on the envelope far outside it (ADMM on a stiff dense QP);
+                # degrade to the problem without it before falling back. Not after refused
+                # data: none of it was applied, and a retry passing only the bounds would
+                # solve the previous step's cost and report a stale "solved".
+                failed = qp_res
+                self._enabled[:] = 0
+                qp_res = self._solve_without_envelope(q, l, u, Px, x0, y0)
+                qp_res = dataclasses.replace(qp_res, solve_s=qp_res.solve_s + failed.solve_s,
+                                             iterations=qp_res.iterations + failed.iterations)
+                envelope_dropped = qp_res.ok
+                if envelope_dropped:
+                    logger.debug("MPC: slip envelope dropped this step (%s)", failed.status)
+            if not qp_res.ok:
+                problem = f"QP {qp_res.status}: {qp_res.reason}"
+        if qp_res is not None and qp_res.ok:
+            # project onto the hard rate box: OSQP meets it only to its primal tolerance
+            # (x is finite here, so min(max()) is np.clip's result without its Python wrapper)
+            du_seq = np.minimum(np.maximum(qp_res.x[:nc], -self._du_max), self._du_max)
+            self._x_prev, self._y_prev = qp_res.x, qp_res.y
+            self._failures = 0
+            self._fallback_left = nc - 1
+            used_fallback = False
+            status = "solved"
+        else:
+            self._x_prev = self._y_prev = None
+            # Fallback: shift the previous optimal Δu sequence; once it is used up (or if
+            # there was none) hold the previous output with zero rate (Autoware-style).
+            self._failures += 1
+            if self._fallback_left > 0:
+                du_seq = np.r_[self._du_seq[1:], 0.0]
+                self._fallback_left -= 1
+            else:
+                du_seq = np.zeros(nc)
+            used_fallback = True
+            status = "failed" if self._failures >= cfg.max_consecutive_failures else "fallback"
+            logger.debug("MPC fallback (%d consecutive): %s", self._failures, problem)
+        du0 = min(max(float(du_seq[0]), -self._du_max), self._du_max)
+        u_m = min(max(u_prev + du0, -umax), umax)
+        self._du_seq = du_seq
+        self._u_prev = u_m
+        if zw is not None and bw is not None:
+            # one step of the MPC's own discretised model, world frame (z_w = X, Y, yaw, vy, r[, δ])
+            zn = zw + bw * u_m
+            predicted = VehicleState(
+                x_m=state.x_m + float(zn[0]), y_m=state.y_m + float(zn[1]),
+                yaw_rad=state.yaw_rad + float(zn[2]), vx_mps=state.vx_mps, vy_mps=float(zn[3]),
+                yaw_rate_radps=float(zn[4]), steer_rad=float(zn[5]) if self._lag else u_m,
+            )
+        else:
+            nan = float("nan")
+            predicted = VehicleState(nan, nan, nan, state.vx_mps, nan, nan, nan)
+        total_s = time.perf_counter() - t0
+        return MpcResult(
+            steer_rad=u_m, status=status, ok=not used_fallback, reason=problem if used_fallback else "",
+            used_fallback=used_fallback, consecutive_failures=self._failures, predicted_next=predicted,
+            build_s=build_s, solve_s=qp_res.solve_s if qp_res is not None else 0.0, total_s=total_s,
+            iterations=qp_res.iterations if qp_res is not None else 0,
+            qp_status=qp_res.status if qp_res is not None else "not_run", du_sequence_rad=du_seq,
+            envelope_dropped=envelope_dropped, degraded=used_fallback or envelope_dropped,
+        )
+
+    def _solve_without_envelope(self, q, l, u, Px, x0, y0) -> QpResult:
+        """This step's QP without the envelope rows (all data passed: never a stale solve);
+        the dual is returned at full size, zero on the envelope rows (their bounds are
+        infinite when none is enforced)."""
+        keep = self._keep_rows
+        res = self._qp_small.solve(q=q, l=l[keep], u=u[keep], Px=Px, x0=x0, y0=None if y0 is None else y0[keep])
+        if res.y.size != keep.size:  # OSQP was not called (refused data): no dual
+            return res
+        y = np.zeros(self._m_rows)
+        y[keep] = res.y
+        return dataclasses.replace(res, y=y)
+
+    def _disturbance_vector(self, d: PredictionDisturbance | None, h0: float) -> np.ndarray:
+        if d is None:
+            return self._zero_dz
+        dz = np.zeros(_NZ)
+        dz[_X] = -math.sin(h0) * d.lateral_m
+        dz[_Y] = math.cos(h0) * d.lateral_m
+        dz[_EY] = d.lateral_m
+        dz[_PSI] = dz[_EPSI] = d.heading_rad
+        dz[_VY] = d.vy_mps
+        dz[_R] = d.yaw_rate_radps
+        return dz

@@ -1,0 +1,162 @@
+"""Paired statistics of a batch: differences against the baseline with uncertainty.
+
+This module owns the numbers the report states about controllers (`predcomp.experiments.report`
+lays them out; the figures draw them). Every comparison is paired: a controller's run
+against the baseline's run of the same scenario, sweep point, context and seed.
+
+- `distinct_runs` marks runs whose ego trace equals another run of the same scenario and
+  controller (``ego_trace_sha256``): another context's (the traffic never reached the
+  ego) or another seed's (a free-flow run is deterministic). Such a run is one outcome
+  counted twice, so each distinct outcome is counted once.
+- `paired_differences` pairs the runs; a run that ended early stays in the table with
+  its outcome (a failure), never dropped.
+- `summarise_pairs` gives, per group, the median difference in centimetres with a
+  bootstrap 95 % confidence interval (`bootstrap_ci`, scipy.stats.bootstrap, BCa, fixed
+  seed), a Wilcoxon signed-rank p-value (scipy.stats.wilcoxon) and the median percentage
+  change, stated only where the baseline's median is above `PERCENT_FLOOR_M`.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+BASELINE = "mpc"
+COMPLETED = "completed"
+#: Below this baseline RMS lateral error a percentage means nothing (millimetres), m.
+PERCENT_FLOOR_M = 0.02
+#: Confidence level of every interval.
+CONFIDENCE = 0.95
+#: Bootstrap resamples and seed (fixed: the report is a pure function of the batch).
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0
+#: Fewest pairs a confidence interval / test is computed from.
+MIN_PAIRS = 3
+#: Worse than this median change (percent) flags a stack in the no-harm table.
+HARM_PCT = 2.0
+
+
+def _setup_key(df: pd.DataFrame) -> list[str]:
+    """Columns that identify a run's setup apart from its controller (sweep keys included)."""
+    cols = list(df.columns)
+    sweep = cols[cols.index("seed") + 1:cols.index("status")] if "seed" in cols and "status" in cols else []
+    return ["scenario", "road_type", *sweep, "context", "seed"]
+
+
+def distinct_runs(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with ``duplicate_of``: the run this one repeats (same scenario, sweep point and
+    controller, identical ego trace), named by its context, or ``seed N`` within the same
+    context (a free-flow run is the same for every seed); "" for the first of each.
+
+    Runs are taken ``free`` first, then in table order; runs without a trace hash are
+    never duplicates.
+    """
+    out = df.copy()
+    out["duplicate_of"] = ""
+    if "ego_trace_sha256" not in out:
+        return out
+    key = [k for k in _setup_key(out) if k not in ("context", "seed")] + ["controller"]
+    order = out["context"].map(lambda c: 0 if c == "free" else 1)
+    first: dict[tuple, tuple[str, object]] = {}
+    for i in out.assign(_o=order).sort_values("_o", kind="stable").index:
+        h = out.at[i, "ego_trace_sha256"]
+        if not isinstance(h, str) or not h:
+            continue
+        k = (*(out.at[i, c] for c in key), h)
+        if k in first:
+            ctx, seed = first[k]
+            out.at[i, "duplicate_of"] = ctx if ctx != out.at[i, "context"] else f"seed {seed}"
+        else:
+            first[k] = (str(out.at[i, "context"]), out.at[i, "seed"])
+    return out
+
+
+def paired_differences(df: pd.DataFrame, metric: str = "rms_lat_err_m",
+                       baseline: str = BASELINE) -> pd.DataFrame:
+    """One row per (controller run, baseline run) of the same setup.
+
+    Columns: the setup key, ``controller``, ``status``, ``baseline_status``,
+    ``baseline`` and ``value`` (the metric, m), ``diff_cm`` (value − baseline, cm: negative =
+    better), ``pct`` (100 (value − baseline) / baseline), ``both_completed`` and
+    ``duplicate_of`` (of the controller's run). Runs that ended early keep their metric
+    (NaN if it has none) and their status: the caller decides how a failure counts.
+    """
+    key = _setup_key(df)
+    marked = distinct_runs(df)
+    base = marked[marked["controller"] == baseline][key + [metric, "status"]].rename(
+        columns={metric: "baseline", "status": "baseline_status"})
+    other = marked[marked["controller"] != baseline][key + ["controller", metric, "status", "duplicate_of"]].rename(
+        columns={metric: "value"})
+    pairs = other.merge(base, on=key, how="inner")
+    pairs["diff_cm"] = 100.0 * (pairs["value"] - pairs["baseline"])
+    pairs["pct"] = 100.0 * (pairs["value"] - pairs["baseline"]) / pairs["baseline"]
+    pairs["both_completed"] = (pairs["status"] == COMPLETED) & (pairs["baseline_status"] == COMPLETED)
+    return pairs
+
+
+def bootstrap_ci(values: Sequence[float], statistic=np.median) -> tuple[float, float]:
+    """Bootstrap confidence interval (BCa, `CONFIDENCE`) of ``statistic``; NaNs if fewer
+    than `MIN_PAIRS` values or all equal (no spread to resample)."""
+    from scipy import stats
+
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=float)
+    if v.size < MIN_PAIRS:
+        return math.nan, math.nan
+    if np.ptp(v) <= 1e-12 * max(1.0, float(np.abs(v).max())):  # no spread (up to rounding)
+        return float(np.median(v)), float(np.median(v))
+    with warnings.catch_warnings():  # BCa on a near-degenerate sample: the percentile fallback below
+        warnings.simplefilter("ignore")
+        res = stats.bootstrap((v,), statistic, n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=CONFIDENCE,
+                              method="BCa", random_state=np.random.default_rng(BOOTSTRAP_SEED))
+    lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    if not (math.isfinite(lo) and math.isfinite(hi)):  # BCa degenerate on tiny samples
+        res = stats.bootstrap((v,), statistic, n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=CONFIDENCE,
+                              method="percentile", random_state=np.random.default_rng(BOOTSTRAP_SEED))
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return lo, hi
+
+
+def wilcoxon_p(diffs: Sequence[float]) -> float:
+    """Two-sided Wilcoxon signed-rank p-value of paired differences (NaN below `MIN_PAIRS`
+    non-zero differences)."""
+    from scipy import stats
+
+    d = np.asarray([x for x in diffs if np.isfinite(x) and x != 0.0], dtype=float)
+    if d.size < MIN_PAIRS:
+        return math.nan
+    return float(stats.wilcoxon(d).pvalue)
+
+
+def summarise_pairs(pairs: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
+    """Per group of ``by``: counts, success and the paired difference with its uncertainty.
+
+    Columns: ``runs`` (pairs, duplicates included), ``distinct`` (pairs whose run is no
+    other context's repeat), ``completed`` (distinct pairs in which the controller's run
+    completed), ``compared`` (distinct pairs in which both completed: the conditional
+    error statistics use these), ``median_diff_cm`` with ``ci_low_cm`` / ``ci_high_cm``,
+    ``wilcoxon_p``, ``baseline_median_m``, ``median_pct`` (NaN where the baseline's median is
+    below `PERCENT_FLOOR_M`) with ``pct_ci_low`` / ``pct_ci_high``.
+    """
+    rows = []
+    for key, g in pairs.groupby(list(by), sort=False, dropna=False):
+        key = key if isinstance(key, tuple) else (key,)
+        distinct = g[g["duplicate_of"] == ""]
+        both = distinct[distinct["both_completed"]]
+        d = both["diff_cm"].to_numpy(dtype=float)
+        lo, hi = bootstrap_ci(d)
+        base_med = float(both["baseline"].median()) if len(both) else math.nan
+        pct_ok = math.isfinite(base_med) and base_med >= PERCENT_FLOOR_M
+        p = both["pct"].to_numpy(dtype=float)
+        plo, phi = bootstrap_ci(p) if pct_ok else (math.nan, math.nan)
+        rows.append({**dict(zip(by, key)), "runs": len(g), "distinct": len(distinct),
+                     "completed": int((distinct["status"] == COMPLETED).sum()), "compared": len(both),
+                     "median_diff_cm": float(np.median(d)) if d.size else math.nan,
+                     "ci_low_cm": lo, "ci_high_cm": hi, "wilcoxon_p": wilcoxon_p(d),
+                     "baseline_median_m": base_med,
+                     "median_pct": float(np.median(p)) if pct_ok and p.size else math.nan,
+                     "pct_ci_low": plo, "pct_ci_high": phi})
+    return pd.DataFrame(rows)

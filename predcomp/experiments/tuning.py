@@ -1,0 +1,166 @@
+"""A fair baseline: the MPC's weights and horizon tuned on the training manoeuvres only.
+
+This module owns the tuning procedures of the reproduction, all on training
+scenarios only. First the baselines: every combination of `GRID` (steering-rate
+weight and prediction horizon) runs on every training scenario, once for the
+mismatched MPC (``mpc``, the model the compensated stacks build on) and once for
+the MPC with the plant's own parameters (``mpc-ideal``); each is given the
+combination with the smallest geometric mean of the RMS lateral error over the
+training runs (every run weighs the same: a plain mean is ruled by the
+full-amplitude DLCs, whose errors are ten times the others') among those that kept
+every run stable. The test conditions are never run here. `tune` returns the table of every combination and
+the choice; `predcomp.experiments.reproduce` applies the choice to every run of that controller
+family (the compensated stacks share the mismatched MPC's). Then the compensation
+for that tuned MPC (`select_compensation`): the feedforward gain as a multiple of
+the model-derived gain and the injection gain, then each one's slip gate onset,
+each chosen with the true error (oracle: the ceiling of each structure, free of
+estimation error) on the training double lane changes, by the smallest mean RMS
+lateral error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pandas as pd
+
+from predcomp.scenario import Scenario
+
+#: The weights searched: steering-rate weight (1/rad^2 per step) and horizon (steps);
+#: the lateral / heading weights stay at their defaults (only the ratios matter).
+GRID: dict[str, tuple] = {"r_steer_rate": (50.0, 100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 6400.0),
+                          "horizon_steps": (15, 25, 35, 50)}
+FAMILIES = ("mpc", "mpc-ideal")
+#: Compensation settings searched (`select_compensation`), none of them 0: the stacks stay
+#: what they are (the paper's u = u_m + Kp e_hat with a gain), only their gains are chosen.
+KP_SCALES = (0.125, 0.25, 0.5, 1.0, 2.0)
+INJECTION_GAINS = (0.25, 0.5, 0.75, 1.0)
+#: Slip gate onsets searched, in units of the envelope's slip limit (`predcomp.control.compensator`).
+GATE_ONSETS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
+
+
+def with_mpc(sc: Scenario, overrides: dict) -> Scenario:
+    """``sc`` with its MPC settings replaced (the control horizon kept within the horizon)."""
+    if not overrides:
+        return sc
+    cfg = dataclasses.replace(sc.mpc, **overrides)
+    if cfg.control_horizon_steps > cfg.horizon_steps:
+        cfg = dataclasses.replace(cfg, control_horizon_steps=cfg.horizon_steps)
+    return dataclasses.replace(sc, mpc=cfg)
+
+
+def tune(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | None = None,
+         progress: Callable[[str], None] | None = None) -> tuple[pd.DataFrame, dict[str, dict]]:
+    """Run the grid on the training scenarios for both families.
+
+    Returns
+    -------
+    table, chosen
+        One row per (family, combination): its settings, mean and max RMS lateral error
+        over the training runs, unstable runs; and per family the chosen overrides.
+    """
+    from predcomp.experiments.robust import map_tasks, run_task
+
+    say = progress or (lambda line: None)
+    g = grid or GRID
+    keys = list(g)
+    combos = [dict(zip(keys, values)) for values in itertools.product(*(g[k] for k in keys))]
+    tasks = [(f"{family}|{i}", j, family, with_mpc(sc, combo), None)
+             for family in FAMILIES for i, combo in enumerate(combos) for j, sc in enumerate(training)]
+    tasks.sort(key=lambda t: -t[3].duration_s)
+    say(f"tune: {len(combos)} MPC settings x {len(training)} training runs x {len(FAMILIES)} models")
+    rows = pd.DataFrame(map_tasks(run_task, tasks, workers, say, "tune"))
+    out, chosen = [], {}
+    for family in FAMILIES:
+        best, best_cost = None, math.inf
+        for i, combo in enumerate(combos):
+            part = rows[rows["condition"] == f"{family}|{i}"]
+            unstable = int((~part["stable"].astype(bool)).sum())
+            rms = part["rms_lat_err_m"].to_numpy(dtype=float)
+            gmean = float(np.exp(np.mean(np.log(np.maximum(rms, 1e-9)))))
+            out.append({"family": family, **combo, "gmean_rms_lat_err_m": gmean,
+                        "mean_rms_lat_err_m": float(rms.mean()), "max_rms_lat_err_m": float(rms.max()),
+                        "unstable_runs": unstable})
+            if unstable == 0 and gmean < best_cost:
+                best, best_cost = combo, gmean
+        chosen[family] = best or {}
+    return pd.DataFrame(out), chosen
+
+
+def markdown(table: pd.DataFrame, chosen: dict[str, dict], defaults: dict) -> list[str]:
+    """The tuning table: mean RMS over the training runs per setting, the choice marked."""
+    keys = list(GRID)
+    lines = ["", "## Baseline tuning (training manoeuvres only)", "",
+             "Every setting on every training run; each family takes the smallest geometric mean of "
+             "the runs' RMS lateral error among the settings with no unstable run. Defaults before "
+             f"tuning: {', '.join(f'{k} = {defaults[k]:g}' for k in keys)}.", "",
+             "| family | " + " | ".join(keys) + " | geometric mean RMS (m) | mean RMS (m) | max RMS (m) | "
+             "unstable | chosen |", "|---|" + "---|" * (len(keys) + 5)]
+    for _, r in table.iterrows():
+        mark = "**yes**" if all(chosen.get(r["family"], {}).get(k) == r[k] for k in keys) else ""
+        lines.append(f"| {r['family']} | " + " | ".join(f"{r[k]:g}" for k in keys)
+                     + f" | {r['gmean_rms_lat_err_m']:.4f} | {r['mean_rms_lat_err_m']:.4f} | "
+                     f"{r['max_rms_lat_err_m']:.4f} | {r['unstable_runs']} | {mark} |")
+    return lines
+
+
+def select_compensation(training: list[Scenario], workers: int = 2,
+                        progress: Callable[[str], None] | None = None) -> tuple[pd.DataFrame, dict]:
+    """Feedforward ``kp_scale`` and ``gate_onset`` (with ``mpc+oracle``), injection
+    ``injection_gain`` and ``injection_gate_onset`` (with ``mpc+oracle-model``) on the
+    training double lane changes: first the gains under the default gates, then each
+    gate's onset under the chosen gains.
+
+    Returns
+    -------
+    table, chosen
+        One row per (setting, value): mean RMS lateral error over the training DLCs and
+        unstable runs; the chosen ``{"kp_scale": .., "injection_gain": .., ...}``.
+    """
+    from predcomp.experiments.robust import map_tasks, run_task
+
+    say = progress or (lambda line: None)
+    dlcs = [sc for sc in training if sc.reference.maneuver == "double_lane_change"]
+    if not dlcs:
+        return pd.DataFrame(), {}
+    stages = ([("kp_scale", v, "mpc+oracle") for v in KP_SCALES]
+              + [("injection_gain", v, "mpc+oracle-model") for v in INJECTION_GAINS],
+              [("gate_onset", v, "mpc+oracle") for v in GATE_ONSETS]
+              + [("injection_gate_onset", v, "mpc+oracle-model") for v in GATE_ONSETS])
+    chosen: dict = {}
+    tables = []
+    for grid in stages:
+        tasks = [(f"{key}|{value:g}", j, ctrl,
+                  dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, **chosen, **{key: value})),
+                  None)
+                 for key, value, ctrl in grid for j, sc in enumerate(dlcs)]
+        say(f"tune: compensation, {len(grid)} settings x {len(dlcs)} training DLCs (oracle)")
+        rows = pd.DataFrame(map_tasks(run_task, tasks, workers, say, "tune compensation"))
+        out = []
+        for key, value, ctrl in grid:
+            part = rows[rows["condition"] == f"{key}|{value:g}"]
+            out.append({"setting": key, "value": value, "controller": ctrl,
+                        "mean_rms_lat_err_m": float(part["rms_lat_err_m"].mean()),
+                        "unstable_runs": int((~part["stable"].astype(bool)).sum())})
+        table = pd.DataFrame(out)
+        for key in dict.fromkeys(k for k, _, _ in grid):
+            ok = table[(table["setting"] == key) & (table["unstable_runs"] == 0)]
+            if not ok.empty:
+                chosen[key] = float(ok.loc[ok["mean_rms_lat_err_m"].idxmin(), "value"])
+        tables.append(table)
+    return pd.concat(tables, ignore_index=True), chosen
+
+
+def compensation_markdown(table: pd.DataFrame, chosen: dict) -> list[str]:
+    """The compensation selection as a table (training DLCs, oracle)."""
+    lines = ["", "## Compensation settings for the tuned MPC (training DLCs, true error)", "",
+             "| setting | value | controller | mean RMS (m) | unstable | chosen |", "|---|---|---|---|---|---|"]
+    for _, r in table.iterrows():
+        mark = "**yes**" if chosen.get(r["setting"]) == r["value"] else ""
+        lines.append(f"| {r['setting']} | {r['value']:g} | {r['controller']} | {r['mean_rms_lat_err_m']:.4f} | "
+                     f"{r['unstable_runs']} | {mark} |")
+    return lines
