@@ -118,7 +118,7 @@ class EstimatorSpec:
 
 @dataclass(frozen=True)
 class TrafficEvent:
-    """One scripted traffic event (see predcomp.sim.traffic for what each kind does).
+    """One scripted traffic event (see predcomp.sim.events for what each kind does).
 
     ``duration_s`` is the braking time (lead_brake) or the lateral manoeuvre time
     (cut_in); ``decel_mps2`` and ``after`` apply to lead_brake, ``side`` and
@@ -138,7 +138,7 @@ class TrafficEvent:
 @dataclass(frozen=True)
 class TrafficSpec:
     """``flow_speed_ratio``: the background flow's mean desired speed in the ego's lane
-    over the ego's cruise speed (None: the lane limits; see predcomp.sim.traffic.FlowSpeeds)."""
+    over the ego's cruise speed (None: the lane limits; see predcomp.sim.demand.FlowSpeeds)."""
 
     context: str
     density_vphpl: float

@@ -1,4 +1,5 @@
-"""Tests of predcomp.sim.traffic: demand planning (pure) and events / density in real SUMO.
+"""Tests of the traffic context: demand planning (predcomp.sim.demand, pure) and events /
+density in real SUMO (predcomp.sim.events, planned by predcomp.sim.traffic).
 
 The SUMO tests run the shipped scenarios in ``scenarios/traffic`` through
 `predcomp.sim.cosim.run_scenario` with the "mpc" controller (durations shortened where the
@@ -19,13 +20,8 @@ from predcomp.errors import UsageError
 from predcomp.road.road import edge_info, read_net
 from predcomp.scenario import TrafficEvent, TrafficSpec, load_scenario
 from predcomp.sim import traffic as traffic_mod
-from predcomp.sim.traffic import (
-    DEFAULT_MIX,
-    DemandParams,
-    demand_routes,
-    density_demand,
-    plan_traffic,
-)
+from predcomp.sim.demand import DEFAULT_MIX, DemandParams, demand_routes, density_demand
+from predcomp.sim.traffic import plan_traffic
 
 REPO = Path(__file__).resolve().parents[1]
 SCEN = REPO / "scenarios" / "traffic"

@@ -9,7 +9,7 @@ import pytest
 
 from predcomp.road.nets import find_netconvert
 from predcomp.road.road import edge_info, read_net
-from predcomp.sim.traffic import CORRIDOR_M, demand_routes, density_demand
+from predcomp.sim.demand import CORRIDOR_M, demand_routes, density_demand
 
 NODES = """<nodes>
   <node id="a" x="0" y="0"/> <node id="b" x="300" y="0"/> <node id="c" x="900" y="0"/>

@@ -39,7 +39,7 @@ class EventTemplate:
     Parameters
     ----------
     kind
-        ``"lead_brake"`` or ``"cut_in"`` (see `predcomp.sim.traffic`).
+        ``"lead_brake"`` or ``"cut_in"`` (see `predcomp.sim.events`).
     onset_s
         Nominal onset, s; capped at half the scenario's duration.
     gap_m
@@ -101,7 +101,7 @@ class Context:
         Keep the scenario file's own ``[traffic]`` table (the ``scenario`` context).
     flow_speed_ratio
         With background traffic: its mean desired speed in the ego's lane over the
-        ego's cruise speed (`predcomp.sim.traffic.FlowSpeeds`); None: the lane limits.
+        ego's cruise speed (`predcomp.sim.demand.FlowSpeeds`); None: the lane limits.
     evasive_ttc_s
         Evasive manoeuvre: the scenario's lane change or DLC (a lane change into a
         neighbouring lane on a lane-keeping road) starts, forced, when the time to
