@@ -45,13 +45,14 @@ def _trace_fingerprint(csv_text: str) -> dict:
 
 
 def _plain_metrics(metrics: dict) -> dict:
-    from predcomp.experiments.batch import is_timing_key
+    from predcomp.experiments.batch_store import is_timing_key
 
     return {k: v for k, v in metrics.items() if not is_timing_key(k) and k not in COLUMN_SET_KEYS}
 
 
 def batch_runs(model: str, out_dir: Path) -> dict:
-    from predcomp.experiments.batch import plan_batch, run_batch
+    from predcomp.experiments.batch import run_batch
+    from predcomp.experiments.batch_plan import plan_batch
 
     runs = {}
     plans = [plan_batch([str(p) for p in sorted((REPO / "scenarios").glob("*.toml"))], CONTROLLERS,

@@ -55,7 +55,7 @@ PUBLIC = {
     "RunResult": "predcomp.sim.cosim",
     "TakeOver": "predcomp.sim.plugin",
     # experiments
-    "plan_batch": "predcomp.experiments.batch",
+    "plan_batch": "predcomp.experiments.batch_plan",
     "run_batch": "predcomp.experiments.batch",
 }
 

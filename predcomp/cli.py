@@ -365,7 +365,9 @@ def _cmd_batch(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from predcomp.experiments.batch import is_finished, parse_seeds, plan_batch, run_batch
+    from predcomp.experiments.batch import run_batch
+    from predcomp.experiments.batch_plan import parse_seeds, plan_batch
+    from predcomp.experiments.batch_store import is_finished
 
     seeds = None
     if args.seeds:

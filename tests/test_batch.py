@@ -19,9 +19,11 @@ import pytest
 
 from predcomp.cli import main
 from predcomp.errors import ScenarioError, UsageError
-from predcomp.experiments import batch
-from predcomp.experiments.batch import execute_run, plan_batch, run_batch
+from predcomp.experiments import batch_plan, batch_store
+from predcomp.experiments.batch import run_batch
+from predcomp.experiments.batch_plan import plan_batch
 from predcomp.experiments.contexts import parse_context
+from predcomp.experiments.executors import execute_run
 
 pytestmark = pytest.mark.sumo
 
@@ -188,7 +190,7 @@ def test_metrics_csv_one_row_per_run_without_wall_clock(plan, reference):
     assert list(df["run_id"]) == [r.run_id for r in plan.runs]
     assert list(df.columns[:9]) == ["run_id", "scenario", "road_type", "controller", "context",
                                     "seed", "ego.speed_mps", "status", "reason"]
-    assert not [c for c in df.columns if batch.is_timing_key(c)]
+    assert not [c for c in df.columns if batch_store.is_timing_key(c)]
     timing = pd.read_csv(reference / "timing.csv")
     assert "wall_s" in timing.columns and len(timing) == len(df)
     for r in plan.runs:
@@ -198,7 +200,7 @@ def test_metrics_csv_one_row_per_run_without_wall_clock(plan, reference):
         assert row["status"] == metrics["status"]
         assert row["rms_lat_err_m"] == pytest.approx(metrics["rms_lat_err_m"], rel=1e-11)
         spec = json.loads((run_dir / "run.json").read_text())
-        assert batch.run_id_of({k: spec[k] for k in ("scenario", "controller", "context", "files")}) == r.run_id
+        assert batch_plan.run_id_of({k: spec[k] for k in ("scenario", "controller", "context", "files")}) == r.run_id
         assert spec["sumo_command"] and "--seed" in spec["sumo_command"]
     info = json.loads((reference / "batch.json").read_text())
     assert info["versions"]["libsumo"] and info["summary"]["runs"] == len(plan.runs)
@@ -229,7 +231,9 @@ def test_rerun_skips_finished_runs(plan, reference):
 
 _KILL_SCRIPT = """
 import sys, time
-from predcomp.experiments.batch import execute_run, plan_batch, run_batch
+from predcomp.experiments.batch import run_batch
+from predcomp.experiments.batch_plan import plan_batch
+from predcomp.experiments.executors import execute_run
 
 def slow(spec):
     time.sleep(0.25)
@@ -369,7 +373,7 @@ def test_same_as_free_compares_the_ego_trace_hash_with_the_free_run(plan):
             for r in plan.runs]
     missing = next(i for i, r in enumerate(plan.runs) if r.context == "free" and r.controller == "stanley")
     rows[missing] = {"status": "error"}  # a failed free run: no counterpart for its runs
-    batch.mark_same_as_free(plan, rows)
+    batch_store.mark_same_as_free(plan, rows)
     for spec, row in zip(plan.runs, rows):
         has_free = not (spec.controller == "stanley" and spec.seed == plan.runs[missing].seed
                         and spec.sweep == plan.runs[missing].sweep)

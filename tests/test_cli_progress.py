@@ -8,6 +8,8 @@ from types import SimpleNamespace
 import pytest
 
 import predcomp.experiments.batch as batch_mod
+import predcomp.experiments.batch_plan as batch_plan_mod
+import predcomp.experiments.batch_store as batch_store_mod
 from predcomp import cli
 from predcomp.experiments.batch import BatchProgress
 
@@ -21,8 +23,8 @@ def _stub_batch(monkeypatch, n_runs: int, already: int = 0) -> dict:
     seen: dict = {}
     runs = [SimpleNamespace(run_id=f"r{i}") for i in range(n_runs)]
     plan = SimpleNamespace(runs=runs, inputs=["a.toml"], skipped=[])
-    monkeypatch.setattr(batch_mod, "plan_batch", lambda *a, **k: plan)
-    monkeypatch.setattr(batch_mod, "is_finished", lambda out, run_id: int(run_id[1:]) < already)
+    monkeypatch.setattr(batch_plan_mod, "plan_batch", lambda *a, **k: plan)
+    monkeypatch.setattr(batch_store_mod, "is_finished", lambda out, run_id: int(run_id[1:]) < already)
 
     def fake_run_batch(plan, out, **kwargs):
         seen.update(kwargs)

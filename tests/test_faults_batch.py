@@ -25,7 +25,9 @@ from predcomp.cli import main
 from predcomp.errors import PredcompError
 from predcomp.experiments import batch as batch_mod
 from predcomp.experiments import results as results_mod
-from predcomp.experiments.batch import execute_run, plan_batch, run_batch
+from predcomp.experiments.batch import run_batch
+from predcomp.experiments.batch_plan import plan_batch
+from predcomp.experiments.executors import execute_run
 from predcomp.scenario import load_scenario
 from predcomp.sim import sumo_bridge as bridge_mod
 from predcomp.sim.cosim import TIMING_COLUMNS, run_scenario
@@ -113,7 +115,8 @@ _KILL_IN_WRITE = """
 import os, signal, sys
 from pathlib import Path
 from predcomp.experiments import results
-from predcomp.experiments.batch import plan_batch, run_batch
+from predcomp.experiments.batch import run_batch
+from predcomp.experiments.batch_plan import plan_batch
 
 target = sys.argv[3]
 orig = results.os.fdopen

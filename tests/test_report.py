@@ -156,7 +156,8 @@ def test_missing_metrics_csv_is_a_usage_error(tmp_path, capsys):
 
 @pytest.mark.sumo
 def test_report_of_a_real_batch(tmp_path):
-    from predcomp.experiments.batch import plan_batch, run_batch
+    from predcomp.experiments.batch import run_batch
+    from predcomp.experiments.batch_plan import plan_batch
 
     scen = tmp_path / "paper_dlc_half_75kmh.toml"
     scen.write_text((REPO / "scenarios" / "paper_dlc_half_75kmh.toml").read_text()

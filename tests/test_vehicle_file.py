@@ -12,7 +12,7 @@ import pytest
 
 from predcomp.cli import main
 from predcomp.errors import ScenarioError, UsageError, VehicleFileError
-from predcomp.experiments.batch import plan_batch
+from predcomp.experiments.batch_plan import plan_batch
 from predcomp.scenario import load_scenario, load_scenarios, scenario_files
 from predcomp.vehicle import vehicle_file as vf
 from predcomp.vehicle.tire import TyreParams

@@ -633,7 +633,8 @@ def batch_speedup(runs: int = 24, duration_s: float = 40.0, workers: tuple[int, 
     1..runs, ``duration_s`` each) on each number of local worker processes, process
     start-up included; a fresh output folder each time; ``repeats`` interleaved rounds,
     the best of each worker count kept."""
-    from predcomp.experiments.batch import plan_batch, run_batch
+    from predcomp.experiments.batch import run_batch
+    from predcomp.experiments.batch_plan import plan_batch
 
     walls: dict[int, float] = {}
     with tempfile.TemporaryDirectory(prefix="predcomp-bench-") as work:

@@ -38,7 +38,7 @@ REPORT_FILE = "report.md"
 FIGURES_DIR = "figures"
 BASELINE = "mpc"
 COMPLETED = "completed"
-# Columns of metrics.csv before the sweep keys (see predcomp.experiments.batch.PARAM_COLUMNS).
+# Columns of metrics.csv before the sweep keys (see predcomp.experiments.batch_store.PARAM_COLUMNS).
 _PARAMS = ("run_id", "scenario", "road_type", "controller", "context", "seed")
 _CONTEXT_ORDER = ("scenario", "free", "light", "dense", "lead_brake", "cut_in", "overtake", "evasive", "merge")
 _CONTROLLER_ORDER = ("mpc", "mpc+elm", "mpc+elm-model", "mpc+bp", "mpc+linear", "mpc+oracle",
