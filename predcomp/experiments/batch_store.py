@@ -11,7 +11,6 @@ import csv
 import dataclasses
 import io
 import json
-import logging
 import platform
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,8 +21,6 @@ from predcomp.experiments.batch_plan import BatchPlan, RunSpec
 from predcomp.experiments.executors import STATUS_ERROR, RunOutcome
 from predcomp.experiments.results import METRICS_FILE, TRACE_FILE, metrics_json
 from predcomp.experiments.results import write_atomic as _write_atomic
-
-logger = logging.getLogger(__name__)
 
 RUNS_DIR = "runs"
 RUN_FILE = "run.json"
