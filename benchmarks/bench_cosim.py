@@ -6,7 +6,7 @@ included) and of the stepping loop alone, and the per-step cost split into SUMO'
 step, the reference sampling, the controller, the plant and the bookkeeping.
 Then, in dense traffic, the loop against bare SUMO stepping the same traffic (same
 demand file, same options, no ego) in the same process, interleaved. The measuring
-code is `predcomp.experiments.bench`'s (`predcomp bench` reports the same figures with the rest).
+code is `predcomp.experiments.bench_loop`'s (`predcomp bench` reports the same figures with the rest).
 
     OMP_NUM_THREADS=1 python benchmarks/bench_cosim.py [--repeats 3]
 """
@@ -20,7 +20,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from threadpoolctl import threadpool_limits  # noqa: E402
 
-from predcomp.experiments.bench import DENSE, FREE_FLOW, PARTS, dense_vs_bare, free_flow_loop  # noqa: E402
+from predcomp.experiments.bench_loop import DENSE, FREE_FLOW, PARTS, dense_vs_bare, free_flow_loop  # noqa: E402
 
 
 def main() -> None:

@@ -2,12 +2,12 @@
 
 Runs the paper's DLC at 75 km/h on the nonlinear plant (no SUMO) with
 `predcomp.control.mpc.PathTrackingMpc` and, at every step, formulates the *same* QP again
-through cvxpy (the PythonRobotics pattern; `predcomp.experiments.bench.cvxpy_step`). Reports
+through cvxpy (the PythonRobotics pattern; `predcomp.experiments.bench_control.cvxpy_step`). Reports
 p50/p99/max of the controller step (build + solve + bookkeeping), the share inside the
 QP solver, the cvxpy time and the ratio, and the largest difference between the two first
 moves. With ``--solvers`` it also runs the MPC on each QP backend, interleaved, and
 prints p50/p99/p99.9/max of the step, the degraded share and the lateral error per
-backend on the paper and the half DLC. BLAS is pinned to one thread. The measuring code is `predcomp.experiments.bench`'s
+backend on the paper and the half DLC. BLAS is pinned to one thread. The measuring code is `predcomp.experiments.bench_control`'s
 (`predcomp bench` reports the same figures with the rest).
 
 Usage::
@@ -29,7 +29,7 @@ import argparse  # noqa: E402
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
-from predcomp.experiments.bench import mpc_closed_loop, mpc_solver_comparison  # noqa: E402
+from predcomp.experiments.bench_control import mpc_closed_loop, mpc_solver_comparison  # noqa: E402
 
 
 def main() -> int:

@@ -4,7 +4,7 @@ Run: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_plant.py [--preset NAME
 
 JIT compilation is excluded (one warm-up step). Each figure is the best of several
 repeats, because the machine is shared; the median is printed too. The measuring code
-is `predcomp.experiments.bench`'s (`predcomp bench` reports the dt 0.05 s line with the rest).
+is `predcomp.experiments.bench_control`'s (`predcomp bench` reports the dt 0.05 s line with the rest).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from predcomp.experiments.bench import plant_cost
+from predcomp.experiments.bench_control import plant_cost
 from predcomp.vehicle.plant import Plant
 from predcomp.vehicle.vehicles import PRESET_NAMES, preset
 

@@ -75,7 +75,7 @@ def after_sumo_steps_us(run, cfg: Path) -> float:
 def main() -> None:
     import argparse
 
-    from predcomp.experiments.bench import grid_city
+    from predcomp.experiments.bench_loop import grid_city
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the three cases")

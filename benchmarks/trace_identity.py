@@ -101,7 +101,7 @@ def _plugin_run(task: tuple) -> dict:
 
 
 def plugin_runs(work: Path) -> dict:
-    from predcomp.experiments.bench import grid_city
+    from predcomp.experiments.bench_loop import grid_city
 
     runs = {}
     ctx = multiprocessing.get_context("spawn")

@@ -86,10 +86,10 @@ def test_table_is_printed_with_every_key(bench):
 
 
 def test_missing_cvxpy_is_a_null_with_a_reason(monkeypatch):
-    from predcomp.experiments import bench
+    from predcomp.experiments import bench_control
 
     monkeypatch.setitem(sys.modules, "cvxpy", None)  # import cvxpy now raises ImportError
-    timing = bench.mpc_closed_loop(repeats=1, cvxpy_steps=2)
+    timing = bench_control.mpc_closed_loop(repeats=1, cvxpy_steps=2)
     assert timing.cvxpy_s.size == 0 and "not installed" in timing.cvxpy_note
     assert timing.total_s.size > 0 and (timing.total_s > 0).all()
     table = format_table({"cvxpy_rebuild_ratio": None, "cvxpy_rebuild_ratio_reason": timing.cvxpy_note})

@@ -10,7 +10,7 @@ import pytest
 
 from predcomp.control.mpc import MpcConfig, PathTrackingMpc
 from predcomp.errors import UsageError
-from predcomp.experiments.bench import FIELDS, dlc_course
+from predcomp.experiments.bench_control import FIELDS, dlc_course
 from predcomp.scenario import ScenarioError, load_scenario
 from predcomp.vehicle import plant as plantmod
 from predcomp.vehicle import vehicles
