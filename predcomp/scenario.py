@@ -711,7 +711,7 @@ def scenario_problems(source: Path, data: dict) -> tuple[Scenario | None, list[s
     """Validate already-parsed TOML ``data`` as if read from ``source`` (net checks too).
 
     Returns the scenario (None on any problem) and the problems, each prefixed by
-    ``source``. Used by `predcomp.experiments.batch` to validate sweep points and traffic contexts.
+    ``source``. Used by `predcomp.experiments.batch_plan` to validate sweep points and traffic contexts.
     """
     problems: list[str] = []
     scenario = _parse(Path(source), data, problems)
