@@ -220,7 +220,7 @@ def _one_step_case():
 
 def test_qp_reference_is_the_mpc_own_prediction_and_model_reference_is_exact():
     from predcomp.control.controllers import model_one_step
-    from predcomp.control.mpc import prediction_error
+    from predcomp.control.prediction_model import prediction_error
 
     driver, state, ref, ideal = _one_step_case()
     r = ideal.mpc.step(state, ref)
@@ -228,7 +228,7 @@ def test_qp_reference_is_the_mpc_own_prediction_and_model_reference_is_exact():
     assert np.allclose(prediction_error(qp, r.predicted_next), 0.0, atol=1e-12)
     exact = model_one_step(ideal.mpc, state, ref, r.steer_rad, "model")
     # independent reference: integrate the same linear model finely (RK4, 200 sub-steps)
-    from predcomp.control.mpc import continuous_model
+    from predcomp.control.prediction_model import continuous_model
 
     e_psi0 = (ref.heading_error_rad + math.pi) % (2 * math.pi) - math.pi
     Ac, Bc, Ec = continuous_model(ideal.mpc.params, state, lag=True, path_heading_error_rad=e_psi0,
@@ -295,7 +295,7 @@ def test_qp_reference_is_the_mpc_own_prediction_at_walking_speed_too():
     import dataclasses
 
     from predcomp.control.controllers import model_one_step
-    from predcomp.control.mpc import prediction_error
+    from predcomp.control.prediction_model import prediction_error
 
     _, state, ref, ideal = _one_step_case()
     slow = dataclasses.replace(state, vx_mps=2.0)

@@ -1,4 +1,5 @@
-"""Tests of predcomp.control.mpc against an independent simulation of the linear bicycle model.
+"""Tests of predcomp.control.mpc and its model (predcomp.control.prediction_model) against an
+independent simulation of the linear bicycle model.
 
 The simulation below is written from the textbook equations (Rajamani 2012 §2.3,
 linear tyres, per-axle stiffness, first-order steering lag) and integrated with
@@ -15,11 +16,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from predcomp.control.mpc import (
-    MpcConfig,
-    MpcResult,
-    PathTrackingMpc,
-    PredictionDisturbance,
+from predcomp.control.mpc import MpcConfig, MpcResult, PathTrackingMpc, PredictionDisturbance
+from predcomp.control.prediction_model import (
     continuous_model,
     discretise,
     lateral_prediction_error_m,
@@ -613,7 +611,7 @@ def test_zoh_envelope_tracks_the_half_dlc_no_worse_than_euler():
 def test_exact_step_equals_the_formed_van_loan_exponential(vx_mps):
     """`_exact_step` (exponential action, used by `model_one_step`) against scipy's expm of
     `discretise` "zoh", from walking speed (|Ac T| >> 1: the step is split) to 160 km/h."""
-    from predcomp.control.mpc import _exact_step
+    from predcomp.control.prediction_model import _exact_step
 
     rng = np.random.default_rng(7)
     cfg = MpcConfig()

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from predcomp.control.controllers import model_one_step
-from predcomp.control.mpc import MpcConfig, PathTrackingMpc, continuous_model, discretise
+from predcomp.control.mpc import MpcConfig, PathTrackingMpc
+from predcomp.control.prediction_model import continuous_model, discretise
 from predcomp.errors import UsageError
 from predcomp.road.course import HorizonReference
 from predcomp.vehicle.bicycle import BicycleParams

@@ -14,7 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from predcomp.control.mpc import MpcConfig, PathTrackingMpc, continuous_model, slip_speed_floor_mps
+from predcomp.control.mpc import MpcConfig, PathTrackingMpc, slip_speed_floor_mps
+from predcomp.control.prediction_model import continuous_model
 from predcomp.road.course import build_course
 from predcomp.road.road import ReferencePath
 from predcomp.vehicle.bicycle import BicycleParams

@@ -22,14 +22,8 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from predcomp.control.baselines import PurePursuit, Stanley
-from predcomp.control.mpc import (
-    MpcConfig,
-    MpcResult,
-    PathTrackingMpc,
-    _exact_step,
-    lateral_prediction_error_m,
-    prediction_error,
-)
+from predcomp.control.mpc import MpcConfig, MpcResult, PathTrackingMpc
+from predcomp.control.prediction_model import _exact_step, lateral_prediction_error_m, prediction_error
 from predcomp.errors import UsageError
 from predcomp.road.course import HorizonReference
 from predcomp.tomlcheck import did_you_mean
@@ -125,10 +119,10 @@ def model_one_step(mpc: PathTrackingMpc, state: VehicleState, ref: HorizonRefere
                    reference: str = "model") -> VehicleState:
     """The MPC model's prediction of the state one control period ahead, world frame.
 
-    The same linearisation as the QP's (`predcomp.control.mpc.continuous_model` at the
+    The same linearisation as the QP's (`predcomp.control.prediction_model.continuous_model` at the
     current state and path projection, input ``steer_rad`` held over the step, vx
     held), solved over one step either exactly (``"model"``: zero-order hold,
-    `predcomp.control.mpc.discretise`) or with the QP's own discretisation (``"qp"``: with
+    `predcomp.control.prediction_model.discretise`) or with the QP's own discretisation (``"qp"``: with
     the default Euler step this equals `MpcResult.predicted_next` without a
     disturbance). With Euler the position update ``X+ = X + T v`` leaves out the
     ``0.5 T² a`` of the step, an error the MPC has even with the plant's true

@@ -1,21 +1,17 @@
 """Linear time-varying MPC for lateral path tracking (Jiang et al. §III-C), on DAQP or OSQP.
 
-This module owns the controller: the MPC's prediction model (the paper's 3-DOF
-bicycle with linear tyres and small angles, eq. (2), linearised at the current state
-every step with analytic Jacobians and discretised by Euler, as the paper does, or by
-exact zero-order hold), the Δu-augmented condensed QP (eqs. (4)–(6)) with soft steering
-bounds, the rate limit inside the QP and a soft tyre envelope (each axle's predicted
-slip angle within μFz/C, the slip at which the linear tyre asks the whole friction
-force — without it the MPC steers into rear-axle saturation near the limit and
-diverges), the fallback when the QP fails, and the MPC's
-own one-step prediction of the next vehicle state in the world frame — the quantity
-whose error ``e = actual - predicted`` the estimator learns. By default the model has a
-first-order steering-lag state (``model="lag"``) and is written in a path-aligned frame
-with curvature feed-forward (``frame="path"``), so any route geometry works; the
-paper's model as is (``model="paper"``) and its global-frame formulation
-(``frame="global"``, paths running roughly along +x) stay selectable for the paper
-reproduction. The QP is set up once in `predcomp.control.qp` and only its changed data (P, q,
-bounds, the envelope rows of A) are updated each step; its sparsity pattern never changes.
+This module owns the controller: its configuration (`MpcConfig`), the Δu-augmented
+condensed QP (eqs. (4)–(6)) with soft steering bounds, the rate limit inside the QP and a
+soft tyre envelope (each axle's predicted slip angle within its limit, `slip_limits_rad`:
+without it the MPC steers into rear-axle saturation near the limit and diverges), the
+fallback when the QP fails, and the MPC's one-step prediction of the next vehicle state
+(`MpcResult.predicted_next`). Its model (`predcomp.control.prediction_model`) has by
+default a steering-lag state (``model="lag"``) and a path-aligned frame with curvature
+feed-forward (``frame="path"``), so any route geometry works; the paper's model as is
+(``model="paper"``) and frame (``frame="global"``, paths roughly along +x) stay selectable
+for the paper reproduction. The QP is set up once in `predcomp.control.qp`; only its
+changed data (P, q, bounds, the envelope rows of A: `predcomp.control.condensing`) are
+updated each step, its sparsity pattern never changes.
 """
 
 from __future__ import annotations
@@ -28,11 +24,26 @@ import time
 from dataclasses import dataclass, field
 from typing import Literal
 
-import numba
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
 
+from predcomp.control.condensing import _all_finite, _assemble, _envelope_bounds, _envelope_misses, _shift
+from predcomp.control.prediction_model import (
+    _D,
+    _EPSI,
+    _EY,
+    _NW,
+    _NZ,
+    _PSI,
+    _R,
+    _VY,
+    _X,
+    _Y,
+    _euler,
+    _model_kernel,
+    _wrap,
+    _zoh,
+)
 from predcomp.control.qp import QP_SOLVERS, QpResult, QpSettings, QpSolver
 from predcomp.errors import UsageError
 from predcomp.road.course import HorizonReference
@@ -42,11 +53,6 @@ from predcomp.vehicle.vehicles import GRAVITY_MPS2
 
 logger = logging.getLogger(__name__)
 
-# Index of each variable in the full model state z used to build every sub-model.
-# X, Y, PSI are deviations from the current world pose; EY, EPSI are path-frame errors.
-_X, _Y, _PSI, _EY, _EPSI, _VY, _R, _D = range(8)
-_NZ = 8
-_NW = 2  # exogenous inputs w = [1 (affine term of the linearisation), path curvature]
 # Envelope rows are enforced where the predicted (normalised) slip reaches this share of
 # the limit under no change or the previous plan; a solution that violates a loose row
 # beyond _ENVELOPE_MISS_TOL triggers one more solve with every row enforced.
@@ -293,120 +299,6 @@ class MpcResult:
     degraded: bool = False
 
 
-def lateral_prediction_error_m(actual: VehicleState, predicted: VehicleState, path_heading_rad: float) -> float:
-    """Signed lateral component of ``e = actual - predicted`` in the path frame, m.
-
-    Parameters
-    ----------
-    actual, predicted
-        The state reached and the MPC's prediction of it (world frame).
-    path_heading_rad
-        Path tangent direction at the point of interest, rad CCW from +x.
-
-    Returns
-    -------
-    float
-        Projection of the CG position error on the path's left normal
-        (``-sin h, cos h``): positive when the car ended up left of the prediction.
-    """
-    ex = actual.x_m - predicted.x_m
-    ey = actual.y_m - predicted.y_m
-    return -math.sin(path_heading_rad) * ex + math.cos(path_heading_rad) * ey
-
-
-def prediction_error(actual: VehicleState, predicted: VehicleState) -> np.ndarray:
-    """Full one-step predictive error ``actual - predicted`` (world frame).
-
-    Returns
-    -------
-    numpy.ndarray
-        (dx_m, dy_m, dyaw_rad wrapped to (-pi, pi], dvy_mps, dyaw_rate_radps).
-    """
-    dyaw = _wrap(actual.yaw_rad - predicted.yaw_rad)
-    return np.array([actual.x_m - predicted.x_m, actual.y_m - predicted.y_m, dyaw,
-                     actual.vy_mps - predicted.vy_mps, actual.yaw_rate_radps - predicted.yaw_rate_radps])
-
-
-def _wrap(angle):
-    """Wrap an angle (scalar or array), rad, to [-pi, pi)."""
-    if type(angle) is float:  # the per-step scalar: Python's % is numpy's mod, without its overhead
-        return (angle + math.pi) % (2.0 * math.pi) - math.pi
-    out = np.mod(np.asarray(angle, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
-    return float(out) if out.ndim == 0 else out
-
-
-@numba.njit(cache=True)
-def _model_kernel(m, iz, a, b, cf, cr, tau, lag, vx, vxt, yaw, vy0, ep0, ey0, kappa0):
-    """`continuous_model` on plain floats (compiled)."""
-    Ac = np.zeros((_NZ, _NZ))
-    Bc = np.zeros(_NZ)
-    Ec = np.zeros((_NZ, _NW))
-    s, c = math.sin(yaw), math.cos(yaw)
-    # World kinematics, paper eq. (2): dX = vx cos(yaw) - vy sin(yaw), dY = vx sin(yaw) + vy cos(yaw),
-    # linearised about (yaw, vy0); affine terms make the model exact at the point.
-    Ac[_X, _PSI] = -vx * s - vy0 * c
-    Ac[_X, _VY] = -s
-    Ec[_X, 0] = vx * c  # f0 - J z0 with the yaw deviation 0: (vx c - vy0 s) - (-s) vy0
-    Ac[_Y, _PSI] = vx * c - vy0 * s
-    Ac[_Y, _VY] = c
-    Ec[_Y, 0] = vx * s
-    Ac[_PSI, _R] = 1.0
-    # Path-frame kinematics (Rajamani 2012 §2.5, no small-angle on e_psi):
-    # de_y = vx sin(e_psi) + vy cos(e_psi);  de_psi = r - kappa * ds,
-    # ds = (vx cos e_psi - vy sin e_psi) / (1 - kappa e_y) frozen at the current state.
-    se, ce = math.sin(ep0), math.cos(ep0)
-    Ac[_EY, _EPSI] = vx * ce - vy0 * se
-    Ac[_EY, _VY] = ce
-    Ec[_EY, 0] = (vx * se + vy0 * ce) - Ac[_EY, _EPSI] * ep0 - ce * vy0
-    Ac[_EPSI, _R] = 1.0
-    denom = max(1.0 - kappa0 * ey0, 0.1)
-    Ec[_EPSI, 1] = -(vx * ce - vy0 * se) / denom
-    # Lateral dynamics, paper eq. (2) with per-axle stiffness (Cf = 2 C_cf) and small angles:
-    # m dvy = -m vx r + Cf (δ - (vy + a r)/vx) + Cr (b r - vy)/vx
-    # Iz dr = a Cf (δ - (vy + a r)/vx) - b Cr (b r - vy)/vx
-    Ac[_VY, _VY] = -(cf + cr) / (m * vxt)
-    Ac[_VY, _R] = -vx + (b * cr - a * cf) / (m * vxt)
-    Ac[_R, _VY] = (b * cr - a * cf) / (iz * vxt)
-    Ac[_R, _R] = -(a * a * cf + b * b * cr) / (iz * vxt)
-    if lag:
-        # first-order actuator: dδ = (u - δ) / tau
-        Ac[_VY, _D] = cf / m
-        Ac[_R, _D] = a * cf / iz
-        Ac[_D, _D] = -1.0 / tau
-        Bc[_D] = 1.0 / tau
-    else:
-        Bc[_VY] = cf / m
-        Bc[_R] = a * cf / iz
-    return Ac, Bc, Ec
-
-
-def continuous_model(
-    params: BicycleParams, state: VehicleState, *, lag: bool, path_heading_error_rad: float,
-    lateral_error_m: float, curvature0_1pm: float, min_speed_mps: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Linearisation of the MPC model at the current state, continuous time.
-
-    The full state is z = (X, Y, yaw, e_y, e_psi, vy, r, δ) with X, Y, yaw as
-    deviations from the current pose; exogenous input w = (1, κ).
-    ``dz/dt ≈ Ac z + Bc u + Ec w`` (exact at the linearisation point).
-
-    Returns
-    -------
-    Ac (8, 8), Bc (8,), Ec (8, 2)
-        In SI units. Without ``lag`` the δ row is zero and u acts on vy, r directly.
-    """
-    m, iz = params.mass_kg, params.yaw_inertia_kgm2
-    a, b = params.cg_to_front_m, params.cg_to_rear_m
-    cf, cr = params.cornering_stiffness_front_npr, params.cornering_stiffness_rear_npr
-    vx = state.vx_mps
-    vxt = max(abs(vx), min_speed_mps)  # speed in the tyre slip terms (1/vx)
-    yaw, vy0 = state.yaw_rad, state.vy_mps
-    ep0 = path_heading_error_rad
-
-    ey0, kappa0 = lateral_error_m, curvature0_1pm
-    return _model_kernel(m, iz, a, b, cf, cr, params.steer_lag_s, lag, vx, vxt, yaw, vy0, ep0, ey0, kappa0)
-
-
 def slip_limits_rad(params: BicycleParams, config: MpcConfig) -> tuple[float, float]:
     """(front, rear) slip angle limits of the envelope, rad (`MpcConfig.envelope_slip_deg`)."""
     if config.envelope_slip_deg is not None:
@@ -446,304 +338,7 @@ def slip_speed_floor_mps(params: BicycleParams, config: MpcConfig) -> float:
     return max(floor, 0.5 * config.dt_s * abs(lam_min))
 
 
-@numba.njit(cache=True)
-def _euler(Ac, Bc, Ec, dt_s):
-    """Paper §III-C: A = I + T Ac, B = T Bc (and E = T Ec)."""
-    return np.eye(Ac.shape[0]) + dt_s * Ac, dt_s * Bc, dt_s * Ec
-
-
-def discretise(
-    Ac: np.ndarray, Bc: np.ndarray, Ec: np.ndarray, dt_s: float, method: str
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Discretise ``dz = Ac z + Bc u + Ec w`` with u, w held over the step.
-
-    ``"euler"``: paper §III-C, A = I + T Ac, B = T Bc. ``"zoh"``: exact,
-    ``expm([[Ac, Bc, Ec], [0, 0, 0]] T)`` (Van Loan 1978).
-    """
-    n = Ac.shape[0]
-    if method == "euler":
-        return np.eye(n) + dt_s * Ac, dt_s * Bc, dt_s * Ec
-    k = 1 + Ec.shape[1]
-    return _zoh(Ac, Bc, Ec, dt_s, np.zeros((n + k, n + k)))
-
-
-def _zoh(Ac, Bc, Ec, dt_s, M):
-    """`discretise` ``"zoh"`` with the Van Loan matrix built in ``M`` ((n+1+nw) square,
-    zero below row n; overwritten)."""
-    n = Ac.shape[0]
-    M[:n, :n] = Ac
-    M[:n, n] = Bc
-    M[:n, n + 1:] = Ec
-    np.multiply(M, dt_s, out=M)  # the same products as M * dt_s, without a temporary
-    Md = scipy.linalg.expm(M)
-    return Md[:n, :n], Md[:n, n].copy(), Md[:n, n + 1:]
-
-
-@numba.njit(cache=True)
-def _exact_step(Ac, Bc, Ec, z0, u, w, dt_s, out):
-    """Exact solution after ``dt_s`` of ``dz = Ac z + Bc u + Ec w`` (u, w held) from z0, in ``out``.
-
-    The action of the Van Loan exponential of `discretise` ``"zoh"`` on (z0, u, w)
-    without forming it (Al-Mohy & Higham 2011 idea, plain form): the step is cut into
-    2^s pieces h with ``|Ac h|_inf <= 0.5`` and each is the Taylor series
-    ``z + sum_k h^k / k! Ac^(k-1) (Ac z + f)``, f = Bc u + Ec w, summed until a term
-    no longer changes the sum (roundoff level, like the Padé of scipy's expm).
-    """
-    n = Ac.shape[0]
-    f = np.empty(n)
-    norm = 0.0
-    for a in range(n):
-        acc = Bc[a] * u
-        row = 0.0
-        for c in range(w.shape[0]):
-            acc += Ec[a, c] * w[c]
-        for c in range(n):
-            row += abs(Ac[a, c])
-        f[a] = acc
-        norm = max(norm, row)
-    if not math.isfinite(norm) or norm * dt_s > 2.0 ** 19:  # not a vehicle model: no answer
-        out[:] = np.nan
-        return
-    pieces = 1
-    h = dt_s
-    while norm * h > 0.5:
-        h *= 0.5
-        pieces *= 2
-    z = z0.copy()
-    term = np.empty(n)
-    nxt = np.empty(n)
-    for _ in range(pieces):
-        for a in range(n):
-            acc = f[a]
-            for c in range(n):
-                acc += Ac[a, c] * z[c]
-            term[a] = h * acc
-            out[a] = z[a] + term[a]
-        for k in range(2, 60):
-            changed = False
-            for a in range(n):
-                acc = 0.0
-                for c in range(n):
-                    acc += Ac[a, c] * term[c]
-                nxt[a] = acc * h / k
-            for a in range(n):
-                term[a] = nxt[a]
-                new = out[a] + term[a]
-                if new != out[a]:
-                    changed = True
-                out[a] = new
-            if not changed:
-                break
-        for a in range(n):
-            z[a] = out[a]
-
-
 _KEY = struct.Struct("6d")  # exact (bitwise) key of a linearisation point, see PathTrackingMpc.discrete_model
-
-
-@numba.njit(cache=True)
-def _condense(At, Bt, xi0, Hh, y_ref, qbar, r_weight, nc, P_rows, P_cols, slack_w, Cc, q_out, Px_out,
-              Gc_out, fc_out):
-    """Condensed QP data of the Δu-augmented model (paper eq. (4)-(5)), in place.
-
-    Prediction ``xi_{i+1} = At xi_i + Bt Δu_i + Hh[i]`` (Δu_i = 0 for i >= nc), outputs
-    y_i = xi_i[0:2]. With Theta the Δu-to-output map and y_free the response to
-    ``xi0`` and Hh: ``P = Theta' Q Theta + R``, ``q = Theta' Q (y_free - y_ref)``.
-    The slack variables (indices >= nc) get ``P_ss = q_s = slack_w[s - nc]``. Writes
-    q_out and the upper triangle values Px_out in the order (P_rows, P_cols). For the
-    constrained outputs ``c_i = Cc xi_i`` it writes their Markov parameters
-    ``Gc_out[k] = Cc At^k Bt`` and free response ``fc_out[i] = Cc xi_free_{i+1}``.
-    """
-    np_ = Hh.shape[0]
-    n = At.shape[0]
-    nco = Cc.shape[0]
-    # M_k = C A^k (C = first two rows) and Cc A^k; G_k = M_k B (Markov parameters), k = 0..Np-1
-    M = np.zeros((2 + nco, n))
-    M[0, 0] = 1.0
-    M[1, 1] = 1.0
-    for o in range(nco):
-        for c in range(n):
-            M[2 + o, c] = Cc[o, c]
-    no = 2 + nco
-    G = np.zeros((np_, 2))
-    Mn = np.zeros((no, n))
-    for k in range(np_):
-        for o in range(no):
-            acc = 0.0
-            for c in range(n):
-                acc += M[o, c] * Bt[c]
-            if o < 2:
-                G[k, o] = acc
-            else:
-                Gc_out[k, o - 2] = acc
-        for o in range(no):
-            for c in range(n):
-                acc = 0.0
-                for e in range(n):
-                    acc += M[o, e] * At[e, c]
-                Mn[o, c] = acc
-        M, Mn = Mn, M
-    # free response and output error
-    err = np.zeros((np_, 2))
-    xf = xi0.copy()
-    xn = np.empty(n)
-    for i in range(np_):
-        for a in range(n):
-            acc = Hh[i, a]
-            for c in range(n):
-                acc += At[a, c] * xf[c]
-            xn[a] = acc
-        xf, xn = xn, xf
-        err[i, 0] = xf[0] - y_ref[i, 0]
-        err[i, 1] = xf[1] - y_ref[i, 1]
-        for o in range(nco):
-            acc = 0.0
-            for c in range(n):
-                acc += Cc[o, c] * xf[c]
-            fc_out[i, o] = acc
-    # Theta[i, o, j] = G[i - j, o] for j <= i  (output of step i+1)
-    Hq = np.zeros((nc, nc))
-    for j1 in range(nc):
-        acc_q = 0.0
-        for i in range(j1, np_):
-            for o in range(2):
-                acc_q += G[i - j1, o] * qbar[o] * err[i, o]
-        q_out[j1] = acc_q
-        for j2 in range(j1, nc):
-            acc = 0.0
-            for i in range(j2, np_):
-                for o in range(2):
-                    acc += G[i - j1, o] * qbar[o] * G[i - j2, o]
-            Hq[j1, j2] = acc
-        Hq[j1, j1] += r_weight
-    for k in range(slack_w.shape[0]):
-        q_out[nc + k] = slack_w[k]
-    for t in range(P_rows.shape[0]):
-        rr = P_rows[t]
-        cc = P_cols[t]
-        if rr >= nc:
-            Px_out[t] = slack_w[rr - nc] if rr == cc else 0.0
-        else:
-            Px_out[t] = Hq[rr, cc]
-
-
-@numba.njit(cache=True)
-def _assemble(Ad, Bd, Ed, z0, dz, kappa, idx, widx, u_prev, y_ref, qw, r_weight, nc, P_rows, P_cols,
-              slack_w, Cc, env_c, env_pos, env_k, env_eo, q_out, Px_out, Ax_out, Gc, fc, zw_out, bw_out):
-    """Select the QP sub-model from the full 8-state model, augment it with the previous
-    input (paper eq. (4)), condense it (`_condense`; Markov parameters ``Gc`` and free
-    response ``fc`` of the envelope outputs), write the envelope's entries of A into
-    ``Ax_out`` (entry t is ``Gc[env_k[t], env_eo[t]]`` at position ``env_pos[t]``), and
-    prepare the world-frame one-step prediction ``z_w(k+1) = zw_out + bw_out * u``
-    (all in place)."""
-    nx = idx.shape[0]
-    nxi = nx + 1
-    np_ = y_ref.shape[0]
-    At = np.zeros((nxi, nxi))
-    Bt = np.zeros(nxi)
-    xi0 = np.zeros(nxi)
-    Hh = np.zeros((np_, nxi))
-    for a in range(nx):
-        ia = idx[a]
-        for c in range(nx):
-            At[a, c] = Ad[ia, idx[c]]
-        At[a, nx] = Bd[ia]
-        Bt[a] = Bd[ia]
-        xi0[a] = z0[ia]
-        for k in range(np_):
-            # exogenous term h_k = E w_k + d, w_k = (1, kappa_k)
-            Hh[k, a] = Ed[ia, 0] + Ed[ia, 1] * kappa[k] + dz[ia]
-    At[nx, nx] = 1.0
-    Bt[nx] = 1.0
-    xi0[nx] = u_prev
-    if Cc.shape[0]:
-        # normalised slip angles of the QP state (.., vy, r[, δ], u_prev), Rajamani 2012 eq. 2.23-2.24:
-        # alpha_f = δ - (vy + a r)/vx (δ: lag state, or the held input u), alpha_r = (b r - vy)/vx;
-        # env_c = (a, b, vx, 1/limit_f, 1/limit_r, column of δ)
-        a_cg, b_cg, vxt, inv_f, inv_r = env_c[0], env_c[1], env_c[2], env_c[3], env_c[4]
-        Cc[0, 2], Cc[0, 3], Cc[0, int(env_c[5])] = -inv_f / vxt, -a_cg * inv_f / vxt, inv_f
-        Cc[1, 2], Cc[1, 3] = -inv_r / vxt, b_cg * inv_r / vxt
-    _condense(At, Bt, xi0, Hh, y_ref, qw, r_weight, nc, P_rows, P_cols, slack_w, Cc, q_out, Px_out, Gc, fc)
-    for t in range(env_pos.shape[0]):
-        Ax_out[env_pos[t]] = Gc[env_k[t], env_eo[t]]
-    for a in range(widx.shape[0]):
-        ia = widx[a]
-        acc = Ed[ia, 0] + Ed[ia, 1] * kappa[0] + dz[ia]
-        for c in range(widx.shape[0]):
-            acc += Ad[ia, widx[c]] * z0[widx[c]]
-        zw_out[a] = acc
-        bw_out[a] = Bd[ia]
-
-
-@numba.njit(cache=True)
-def _shift(prev, src, out):
-    """out[j] = prev[src[j]], or 0 where src[j] < 0 (the shifted warm start)."""
-    for j in range(src.shape[0]):
-        out[j] = prev[src[j]] if src[j] >= 0 else 0.0
-
-
-@numba.njit(cache=True)
-def _all_finite(a, b, c, d):
-    """True iff every entry of the four arrays is finite."""
-    for arr in (a, b, c, d):
-        for v in arr:
-            if not math.isfinite(v):
-                return False
-    return True
-
-
-@numba.njit(cache=True)
-def _envelope_value(Gc, fc, du, i, o):
-    """Envelope output o at predicted step i+1 for the increments du (condensed model)."""
-    acc = fc[i, o]
-    for j in range(min(i + 1, du.shape[0])):
-        acc += Gc[i - j, o] * du[j]
-    return acc
-
-
-@numba.njit(cache=True)
-def _envelope_bounds(Gc, fc, du_a, du_b, margin, step_mask, enabled, env_row, env_ri, env_ro, env_up, l_out, u_out):
-    """Bounds of the envelope rows ``-1 - s <= c <= 1 + s`` (normalised outputs).
-
-    A row pair (step i, output o) is enforced if ``enabled[o, i]`` is set on entry or
-    its value under either increment sequence (e.g. zero and the previous plan
-    shifted) reaches ``margin``; otherwise both bounds are infinite, which OSQP treats
-    as a loose row (minimal step size), so rows far from the envelope do not slow
-    its convergence. Writes ``enabled`` and the bounds; returns the count enforced.
-    """
-    np_ = fc.shape[0]
-    count = 0
-    for o in range(fc.shape[1]):
-        for i in range(np_):
-            if not step_mask[o, i]:
-                continue
-            if not enabled[o, i]:
-                va = abs(_envelope_value(Gc, fc, du_a, i, o))
-                vb = abs(_envelope_value(Gc, fc, du_b, i, o))
-                enabled[o, i] = 1 if max(va, vb) >= margin else 0
-            count += enabled[o, i]
-    for t in range(env_row.shape[0]):
-        o, i, r = env_ro[t], env_ri[t], env_row[t]
-        if env_up[t]:
-            l_out[r] = -np.inf
-            u_out[r] = 1.0 - fc[i, o] if enabled[o, i] else np.inf
-        else:
-            l_out[r] = -1.0 - fc[i, o] if enabled[o, i] else -np.inf
-            u_out[r] = np.inf
-    return count
-
-
-@numba.njit(cache=True)
-def _envelope_misses(Gc, fc, du, slack, tol, step_mask, enabled):
-    """Enable the loose row pairs that the solution ``du`` violates (``|c| > 1 + s + tol``,
-    s the axle's slack); returns how many were enabled."""
-    added = 0
-    for o in range(fc.shape[1]):
-        for i in range(fc.shape[0]):
-            if step_mask[o, i] and not enabled[o, i] and abs(_envelope_value(Gc, fc, du, i, o)) > 1.0 + slack[o] + tol:
-                enabled[o, i] = 1
-                added += 1
-    return added
 
 
 class PathTrackingMpc:
@@ -934,9 +529,9 @@ class PathTrackingMpc:
         self, state: VehicleState, *, path_heading_error_rad: float, lateral_error_m: float,
         curvature0_1pm: float, method: str,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """This MPC's linearised model at a state, discretised with ``method`` (`discretise`).
+        """This MPC's linearised model at a state, discretised with ``method`` (`prediction_model.discretise`).
 
-        The same model as `continuous_model` with this MPC's parameters, lag flag and
+        The same model as `prediction_model.continuous_model` with this MPC's parameters, lag flag and
         slip-speed floor. The last linearisation point is cached (compared bitwise; `step`
         fills it with its own), so asking again for the state `step` just used costs no
         rebuild; the result is the same bit for bit either way.
@@ -974,7 +569,7 @@ class PathTrackingMpc:
         self, state: VehicleState, *, path_heading_error_rad: float, lateral_error_m: float,
         curvature0_1pm: float,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """This MPC's continuous linearised model (Ac, Bc, Ec) at a state (`continuous_model`
+        """This MPC's continuous linearised model (Ac, Bc, Ec) at a state (`prediction_model.continuous_model`
         with its parameters, lag flag and slip-speed floor), cached like `discrete_model`.
 
         Shared with the cache: do not modify.

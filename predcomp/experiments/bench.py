@@ -41,7 +41,7 @@ DENSE = "traffic/motorway_dense"
 PARTS = ("sumo", "observe", "push", "reference", "controller", "plant", "bookkeeping")
 #: State fields of `predcomp.vehicle.state.VehicleState`, in order.
 FIELDS = ("x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps", "steer_rad")
-#: QP states (e_y, e_psi, vy, r, delta) in predcomp.control.mpc's full model (path frame, lag).
+#: QP states (e_y, e_psi, vy, r, delta) in predcomp.control.prediction_model's full model (path frame, lag).
 QP_STATES = [3, 4, 5, 6, 7]
 #: Headline keys of `run_bench`, in table order, with their targets (issue 8).
 TARGETS: dict[str, str] = {
@@ -131,7 +131,8 @@ def cvxpy_step(cp: Any, params, cfg, state, ref, u_prev: float, solver: str = "O
     The PythonRobotics pattern: state and input variables, one equality constraint per
     predicted step, built from independently assembled matrices and solved from scratch.
     """
-    from predcomp.control.mpc import continuous_model, discretise, slip_limits_rad
+    from predcomp.control.mpc import slip_limits_rad
+    from predcomp.control.prediction_model import continuous_model, discretise
 
     t0 = time.perf_counter()
     e_psi0 = (ref.heading_error_rad + np.pi) % (2 * np.pi) - np.pi

@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from predcomp.control.controllers import COMPENSATED, Controller, StepContext, make_controller
-from predcomp.control.mpc import lateral_prediction_error_m, prediction_error
+from predcomp.control.prediction_model import lateral_prediction_error_m, prediction_error
 from predcomp.errors import SumoError
 from predcomp.learning.features import step_inputs
 from predcomp.road.course import Course, build_course, lane_blend_offsets, lanes_left_of
