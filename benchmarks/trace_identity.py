@@ -37,7 +37,7 @@ PLUGIN_SIM_S = 20.0
 
 def _trace_fingerprint(csv_text: str) -> dict:
     """Per column, the sha256 of its text as trace.csv has it (timing columns left out)."""
-    from predcomp.sim.cosim import TIMING_COLUMNS
+    from predcomp.sim.records import TIMING_COLUMNS
 
     trace = pd.read_csv(io.StringIO(csv_text), dtype=str, keep_default_na=False)
     return {c: hashlib.sha256("\n".join(trace[c]).encode()).hexdigest()

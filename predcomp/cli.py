@@ -171,11 +171,12 @@ def _times(factor: float) -> str:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.control.controllers import CONTROLLERS
+    from predcomp.control.controllers import COMPENSATED, CONTROLLERS
     from predcomp.errors import ScenarioError, UsageError
     from predcomp.experiments.results import write_run
     from predcomp.scenario import load_scenarios
-    from predcomp.sim.cosim import COMPENSATED, COMPLETED, run_scenario
+    from predcomp.sim.cosim import run_scenario
+    from predcomp.sim.records import COMPLETED
     from predcomp.tomlcheck import did_you_mean
 
     scenarios = load_scenarios(args.scenarios)

@@ -3,7 +3,8 @@
 from pathlib import Path
 
 from predcomp.cli import main
-from predcomp.sim.cosim import Outcome, RunResult
+from predcomp.sim.cosim import RunResult
+from predcomp.sim.records import TRACE_COLUMNS, Outcome
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = REPO / "tests" / "scenarios_broken" / "models"
@@ -68,7 +69,7 @@ def test_a_sumo_that_fails_to_start_exits_1(monkeypatch, tmp_path, capsys):
         m = {"status": outcome.status, "reason": outcome.reason, "scenario": "s", "controller": "mpc",
              "rms_lat_err_m": float("nan"), "max_abs_lat_err_m": float("nan"), "max_abs_steer_rad": float("nan"),
              "qp_fail_count": 0, "realtime_factor": float("nan")}
-        return RunResult(trace=pd.DataFrame(columns=list(cosim.TRACE_COLUMNS)), metrics=m, outcome=outcome,
+        return RunResult(trace=pd.DataFrame(columns=list(TRACE_COLUMNS)), metrics=m, outcome=outcome,
                          sumo_command=[])
 
     monkeypatch.setattr(cosim, "run_scenario", failed)

@@ -1,6 +1,6 @@
 """Closed loop, no SUMO: the controller stacks steering the nonlinear plant through double lane changes.
 
-Everything runs through the co-simulation's own pieces — `predcomp.sim.cosim.EgoDriver`
+Everything runs through the co-simulation's own pieces — `predcomp.sim.driver.EgoDriver`
 (plant + controller stack + course, one call per control step) and a
 `predcomp.road.course.build_course` course: the paper's double-lane-change function
 (DESIGN.md §6, `predcomp.road.reference.DoubleLaneChange`) on a synthetic straight lane
@@ -27,7 +27,7 @@ from predcomp.control.mpc import MpcConfig
 from predcomp.road.course import build_course
 from predcomp.road.reference import DoubleLaneChange
 from predcomp.road.road import ReferencePath
-from predcomp.sim.cosim import EgoDriver
+from predcomp.sim.driver import EgoDriver
 from predcomp.vehicle import vehicles
 from predcomp.vehicle.bicycle import ModelMismatch
 

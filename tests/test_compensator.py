@@ -25,7 +25,8 @@ from predcomp.learning.elm import Standardiser
 from predcomp.learning.estimators import LinearRegressor, make_model
 from predcomp.learning.features import FEATURE_SETS, TARGETS, trace_features
 from predcomp.scenario import load_scenario
-from predcomp.sim.cosim import TIMING_COLUMNS, make_driver
+from predcomp.sim.driver import make_driver
+from predcomp.sim.records import TIMING_COLUMNS
 from predcomp.vehicle.bicycle import BicycleParams
 
 REPO = Path(__file__).resolve().parents[1]
@@ -210,7 +211,7 @@ def _one_step_case():
     driver = make_driver(sc, "mpc")
     for _ in range(70):  # into the first lane change: lateral acceleration, curvature
         driver.step()
-    from predcomp.sim.cosim import _state_of
+    from predcomp.sim.driver import _state_of
 
     state = _state_of(driver.state)
     ref, _ = driver.course.horizon(state, driver.s_m, sc.mpc.horizon_steps, sc.control_period_s)
@@ -254,7 +255,7 @@ def test_euler_reference_error_is_its_truncation_and_the_exact_one_is_not():
     r = ideal.mpc.step(state, ref)
     x0 = driver.state
     nxt = driver.plant.step(x0, r.steer_rad, state.vx_mps, 0.05)
-    from predcomp.sim.cosim import _state_of
+    from predcomp.sim.driver import _state_of
 
     actual = _state_of(nxt.state)
     e_qp = error_components(actual, model_one_step(ideal.mpc, state, ref, r.steer_rad, "qp"), ref)

@@ -12,7 +12,8 @@ import pytest
 from predcomp.cli import main
 from predcomp.experiments.results import METRICS_FILE, TRACE_FILE, write_run
 from predcomp.scenario import load_scenario
-from predcomp.sim.cosim import TIMING_COLUMNS, TRACE_COLUMNS, run_scenario
+from predcomp.sim.cosim import run_scenario
+from predcomp.sim.records import TIMING_COLUMNS, TRACE_COLUMNS
 
 pytestmark = pytest.mark.sumo
 REPO = Path(__file__).resolve().parents[1]
@@ -132,7 +133,7 @@ class _Obs:
 def _session(stall_time_s=10.0):
     from types import SimpleNamespace
 
-    from predcomp.sim.cosim import EgoSession
+    from predcomp.sim.session import EgoSession
 
     # time_s: the trace clock the session quotes in reasons (the driver's)
     return EgoSession(None, SimpleNamespace(dt_s=0.1, time_s=0.0), stall_time_s=stall_time_s)
@@ -163,7 +164,7 @@ def test_waiting_behind_a_standing_leader_is_not_stalled():
 def test_speed_limited_by_names_the_binding_limit():
     from types import SimpleNamespace
 
-    from predcomp.sim.cosim import EgoDriver
+    from predcomp.sim.driver import EgoDriver
 
     course = SimpleNamespace(speed_limit_at=lambda s: 15.0, base_s=lambda s: s)
     me = SimpleNamespace(course=course, cruise_speed_mps=20.0, s_m=0.0)

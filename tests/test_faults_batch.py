@@ -28,7 +28,8 @@ from predcomp.experiments import results as results_mod
 from predcomp.experiments.batch import execute_run, plan_batch, run_batch
 from predcomp.scenario import load_scenario
 from predcomp.sim import sumo_bridge as bridge_mod
-from predcomp.sim.cosim import TIMING_COLUMNS, run_scenario
+from predcomp.sim.cosim import run_scenario
+from predcomp.sim.records import TIMING_COLUMNS
 
 pytestmark = pytest.mark.sumo
 

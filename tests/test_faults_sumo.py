@@ -17,7 +17,8 @@ import pytest
 
 from predcomp.scenario import load_scenario
 from predcomp.sim import sumo_bridge as bridge_mod
-from predcomp.sim.cosim import TIMING_COLUMNS, run_scenario
+from predcomp.sim.cosim import run_scenario
+from predcomp.sim.records import TIMING_COLUMNS
 
 pytestmark = pytest.mark.sumo
 

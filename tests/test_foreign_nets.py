@@ -152,11 +152,11 @@ def test_zigzag_junction_raw_path_costs_speed_and_accuracy(corpus, tmp_path, mon
     # one makes the course slow for R 8.5 m (sqrt(0.5 g x 8.5) = 6.5 m/s) and tracks worse
     import functools
 
-    import predcomp.sim.cosim as cosim
+    import predcomp.sim.driver as driver
 
     sc = load_scenario(fn.scenario_file(tmp_path, corpus["zigzag_junction"], 20.0))
     bounded = run_scenario(sc, "mpc")
-    monkeypatch.setattr(cosim, "lane_centre_path", functools.partial(lane_centre_path, curvature_window_s=None))
+    monkeypatch.setattr(driver, "lane_centre_path", functools.partial(lane_centre_path, curvature_window_s=None))
     raw = run_scenario(sc, "mpc")
     assert bounded.metrics["status"] == raw.metrics["status"] == "completed"
     # measured: min speed 11.6 vs 6.x m/s; max lateral error 0.086 vs 0.136 m

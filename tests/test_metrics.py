@@ -8,13 +8,13 @@ import pandas as pd
 import pytest
 
 from predcomp.experiments.results import metrics_json, read_metrics, write_atomic, write_run
-from predcomp.sim.cosim import TRACE_COLUMNS
 from predcomp.sim.metrics import (
     interaction_metrics,
     min_time_to_collision_s,
     tracking_metrics,
     value_at_station,
 )
+from predcomp.sim.records import TRACE_COLUMNS
 
 
 def synthetic_trace(n=101, dt=0.05) -> pd.DataFrame:

@@ -589,7 +589,7 @@ def test_zoh_envelope_tracks_the_half_dlc_no_worse_than_euler():
     from pathlib import Path
 
     from predcomp.scenario import load_scenario
-    from predcomp.sim.cosim import make_driver
+    from predcomp.sim.driver import make_driver
 
     root = Path(__file__).resolve().parents[1]
     sc = load_scenario(root / "scenarios" / "paper_dlc_half_75kmh.toml")
@@ -637,7 +637,7 @@ def _dlc_trace(monkeypatch_full: bool, monkeypatch, vehicle: str = "d_class_seda
     """(lateral error, steering) of the mismatched MPC on the half DLC at 60 km/h, and how
     many solves went to the QP without the envelope rows."""
     from predcomp.control.controllers import make_controller
-    from predcomp.sim.cosim import EgoDriver
+    from predcomp.sim.driver import EgoDriver
     from predcomp.vehicle import vehicles
     from predcomp.vehicle.bicycle import ModelMismatch
 

@@ -20,7 +20,7 @@ from predcomp.control.mpc import MpcConfig
 from predcomp.experiments.contexts import CONTEXTS, ContextNotApplicable, apply_context
 from predcomp.road.course import build_course
 from predcomp.road.road import ReferencePath
-from predcomp.sim.cosim import SCRIPTED_PREVIEW_MARGIN_S, EgoDriver
+from predcomp.sim.driver import SCRIPTED_PREVIEW_MARGIN_S, EgoDriver
 from predcomp.sim.sumo_bridge import EgoObservation, Neighbour
 from predcomp.sim.tactics import entry_gaps_ok
 from predcomp.vehicle import vehicles

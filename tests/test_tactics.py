@@ -58,7 +58,8 @@ def test_ego_overtakes_a_slow_truck_in_sumo(tmp_path):
     from dataclasses import replace
 
     from predcomp.scenario import load_scenario
-    from predcomp.sim.cosim import EGO_ID, EgoSession, make_driver
+    from predcomp.sim.driver import make_driver
+    from predcomp.sim.session import EGO_ID, EgoSession
     from predcomp.sim.sumo_bridge import SumoBridge, SumoOptions
 
     repo = Path(__file__).resolve().parents[1]

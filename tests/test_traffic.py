@@ -331,7 +331,7 @@ def test_density_traffic_in_sumo_matches_flow(captured):
 
 @pytest.mark.sumo
 def test_same_seed_same_trace_other_seed_other_traffic():
-    from predcomp.sim.cosim import TIMING_COLUMNS
+    from predcomp.sim.records import TIMING_COLUMNS
 
     sc = dataclasses.replace(load_scenario(SCEN / "motorway_dense.toml"), duration_s=6.0)
     a, b, c = _run(sc, seed=3), _run(sc, seed=3), _run(sc, seed=4)

@@ -186,7 +186,7 @@ def test_cut_in_is_not_staged_in_a_lane_the_dlc_enters():
 
 def test_lane_end_blend_of_the_onramp_is_one_lane_left():
     from predcomp.road.course import lane_blend_offsets
-    from predcomp.sim.cosim import course_for
+    from predcomp.sim.driver import course_for
 
     sc = load_scenario(SCENARIOS / "motorway_onramp.toml")
     course, _ = course_for(sc, sc.ego.vehicle_params)

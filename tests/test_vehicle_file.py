@@ -306,7 +306,7 @@ def test_batch_run_ids_change_when_the_vehicle_file_changes(tmp_path):
 
 
 def test_the_mpc_model_is_derived_from_the_resolved_vehicle(tmp_path):
-    from predcomp.sim.cosim import make_driver
+    from predcomp.sim.driver import make_driver
     from predcomp.vehicle.bicycle import apply_mismatch
 
     scen = tmp_path / "s.toml"

@@ -85,7 +85,7 @@ PARAM_COLUMNS = ("run_id", "scenario", "road_type", "controller", "context", "se
 _PARAM_KEYS = ("scenario", "road_type", "controller", "seed")
 #: The traffic context whose runs are the free-flow counterparts (metrics.csv same_as_free).
 FREE_CONTEXT = "free"
-#: The metrics.json key with the hash of the ego's trace (predcomp.sim.cosim.ego_trace_sha256).
+#: The metrics.json key with the hash of the ego's trace (predcomp.sim.records.ego_trace_sha256).
 HASH_KEY = "ego_trace_sha256"
 # Statuses of rows without a metrics.json
 STATUS_ERROR = "error"
@@ -769,7 +769,7 @@ def mark_same_as_free(plan: BatchPlan, rows: list[dict]) -> None:
 
     True / False where the run and its free-flow counterpart (same scenario, sweep
     point, controller and seed; context `FREE_CONTEXT`) both have an
-    ``ego_trace_sha256`` (`predcomp.sim.cosim.ego_trace_sha256`: the ego's trace columns,
+    ``ego_trace_sha256`` (`predcomp.sim.records.ego_trace_sha256`: the ego's trace columns,
     not the traffic's view) and they are / are not equal; None (an empty cell) for the
     free runs themselves and where the counterpart is missing, not run or failed.
     """

@@ -242,7 +242,7 @@ def feature_start_m(scenario: Scenario) -> float:
     """
     if scenario.reference.maneuver != "lane_centre":
         return float(scenario.reference.start_s_m)
-    from predcomp.sim.cosim import course_for
+    from predcomp.sim.driver import course_for
 
     course, start = course_for(scenario, scenario.ego.vehicle_params)
     path = course.lane_path
@@ -311,7 +311,7 @@ def _manoeuvre_sides(scenario: Scenario, until_s: float) -> set[str]:
     if scenario.reference.maneuver == "lane_centre":
         return set()
     from predcomp.road.reference import OffsetSum
-    from predcomp.sim.cosim import course_for
+    from predcomp.sim.driver import course_for
     from predcomp.sim.tactics import lane_entries_m
 
     vehicle = scenario.ego.vehicle_params

@@ -13,7 +13,7 @@ differences, for
   (``steer_actual_rad``) moved by +-h. An estimator without them (the paper's
   features) has no direct gain; its feedback runs through the next state.
 
-It drives the ego without SUMO (`predcomp.sim.cosim.make_driver`, free flow) and
+It drives the ego without SUMO (`predcomp.sim.driver.make_driver`, free flow) and
 changes nothing in the run: the probes are pure evaluations.
 """
 
@@ -42,7 +42,7 @@ def loop_gain_along(scenario: Scenario, controller: str = "mpc+elm", estimators:
     from predcomp.control.compensator import model_gain
     from predcomp.control.controllers import CompensatedStack, error_components, model_one_step
     from predcomp.learning.features import feature_matrix
-    from predcomp.sim.cosim import make_driver
+    from predcomp.sim.driver import make_driver
 
     driver = make_driver(scenario, controller, estimators=estimators)
     stack = driver.controller

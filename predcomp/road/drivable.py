@@ -10,7 +10,7 @@ order), against the span at their stations.
 
 On junctions (internal edges, ids starting with ``':'``) the drivable area is the
 junction's polygon, not lanes: the span there is unbounded (no check), which a
-lateral error above `predcomp.sim.cosim.LOST_PATH_LAT_ERR_M` still catches.
+lateral error above `predcomp.sim.driver.LOST_PATH_LAT_ERR_M` still catches.
 """
 
 from __future__ import annotations

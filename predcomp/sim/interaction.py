@@ -1,10 +1,11 @@
 """How the ego and the traffic around it touch: footprint gaps, time to collision,
 the deceleration the ego forces on the vehicles behind it, and gap-rule conflicts.
 
-Pure geometry and book-keeping on plain numbers (no SUMO import): the loop
-(`predcomp.sim.cosim`) feeds it SUMO's nearby vehicles (`predcomp.sim.sumo_bridge.NearbyVehicle`
-has the same fields as `Box` plus speed and acceleration) once per step and writes
-the results into the trace; `predcomp.sim.metrics` reduces the trace.
+Pure geometry and book-keeping on plain numbers (no SUMO import): the loop's SUMO
+session (`predcomp.sim.session`) feeds it SUMO's nearby vehicles
+(`predcomp.sim.sumo_bridge.NearbyVehicle` has the same fields as `Box` plus speed and
+acceleration) once per step and writes the results into the trace;
+`predcomp.sim.metrics` reduces the trace.
 
 The loop computes the gaps, times to collision and along-track offsets of all nearby
 vehicles in one call of `nearby_contacts` (numba); `box_gap` and `time_to_collision_s`

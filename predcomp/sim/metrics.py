@@ -111,7 +111,7 @@ def interaction_metrics(trace: pd.DataFrame) -> dict:
     trace
         One row per control step with the columns speed_limited_by, gap_any_m,
         ttc_any_s, decel_behind_mps2, emergency_decel_behind_mps2, conflicts_started
-        and off_road_overhang_m (`predcomp.sim.cosim.TRACE_COLUMNS`).
+        and off_road_overhang_m (`predcomp.sim.records.TRACE_COLUMNS`).
 
     Returns
     -------

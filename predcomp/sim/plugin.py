@@ -32,7 +32,8 @@ import pandas as pd
 
 from predcomp.errors import SumoError, UsageError
 from predcomp.scenario import Scenario, load_scenario
-from predcomp.sim.cosim import TRACE_COLUMNS, EgoSession, Outcome, taken_over_driver
+from predcomp.sim.records import TRACE_COLUMNS, Outcome
+from predcomp.sim.session import EgoSession, taken_over_driver
 
 
 class TakeOver:

@@ -15,7 +15,7 @@ change reference by the driver (`predcomp.road.course.Course.with_lane_change`).
 
 A scripted manoeuvre (lane change, DLC) that enters a lane waits, unless the scenario
 marks it forced, until `entry_gaps_ok`: MOBIL's safe-braking criterion with Krauss
-drivers at the predicted entry (the driver postpones it, `predcomp.sim.cosim.EgoDriver`).
+drivers at the predicted entry (the driver postpones it, `predcomp.sim.driver.EgoDriver`).
 
 Overtaking gap acceptance follows the usual time-gap form (e.g. the safe-gap criterion of
 Gipps 1986 and MOBIL, Kesting et al. 2007, in its simplest deterministic reading):
