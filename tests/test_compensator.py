@@ -25,7 +25,8 @@ from predcomp.learning.elm import Standardiser
 from predcomp.learning.estimators import LinearRegressor, make_model
 from predcomp.learning.features import FEATURE_SETS, TARGETS, trace_features
 from predcomp.scenario import load_scenario
-from predcomp.sim.cosim import TIMING_COLUMNS, make_driver
+from predcomp.sim.driver import make_driver
+from predcomp.sim.records import TIMING_COLUMNS
 from predcomp.vehicle.bicycle import BicycleParams
 
 REPO = Path(__file__).resolve().parents[1]
@@ -210,7 +211,7 @@ def _one_step_case():
     driver = make_driver(sc, "mpc")
     for _ in range(70):  # into the first lane change: lateral acceleration, curvature
         driver.step()
-    from predcomp.sim.cosim import _state_of
+    from predcomp.sim.driver import _state_of
 
     state = _state_of(driver.state)
     ref, _ = driver.course.horizon(state, driver.s_m, sc.mpc.horizon_steps, sc.control_period_s)
@@ -220,7 +221,7 @@ def _one_step_case():
 
 def test_qp_reference_is_the_mpc_own_prediction_and_model_reference_is_exact():
     from predcomp.control.controllers import model_one_step
-    from predcomp.control.mpc import prediction_error
+    from predcomp.control.prediction_model import prediction_error
 
     driver, state, ref, ideal = _one_step_case()
     r = ideal.mpc.step(state, ref)
@@ -228,7 +229,7 @@ def test_qp_reference_is_the_mpc_own_prediction_and_model_reference_is_exact():
     assert np.allclose(prediction_error(qp, r.predicted_next), 0.0, atol=1e-12)
     exact = model_one_step(ideal.mpc, state, ref, r.steer_rad, "model")
     # independent reference: integrate the same linear model finely (RK4, 200 sub-steps)
-    from predcomp.control.mpc import continuous_model
+    from predcomp.control.prediction_model import continuous_model
 
     e_psi0 = (ref.heading_error_rad + math.pi) % (2 * math.pi) - math.pi
     Ac, Bc, Ec = continuous_model(ideal.mpc.params, state, lag=True, path_heading_error_rad=e_psi0,
@@ -254,7 +255,7 @@ def test_euler_reference_error_is_its_truncation_and_the_exact_one_is_not():
     r = ideal.mpc.step(state, ref)
     x0 = driver.state
     nxt = driver.plant.step(x0, r.steer_rad, state.vx_mps, 0.05)
-    from predcomp.sim.cosim import _state_of
+    from predcomp.sim.driver import _state_of
 
     actual = _state_of(nxt.state)
     e_qp = error_components(actual, model_one_step(ideal.mpc, state, ref, r.steer_rad, "qp"), ref)
@@ -295,7 +296,7 @@ def test_qp_reference_is_the_mpc_own_prediction_at_walking_speed_too():
     import dataclasses
 
     from predcomp.control.controllers import model_one_step
-    from predcomp.control.mpc import prediction_error
+    from predcomp.control.prediction_model import prediction_error
 
     _, state, ref, ideal = _one_step_case()
     slow = dataclasses.replace(state, vx_mps=2.0)

@@ -30,7 +30,8 @@ from predcomp.experiments.batch_plan import plan_batch
 from predcomp.experiments.executors import execute_run
 from predcomp.scenario import load_scenario
 from predcomp.sim import sumo_bridge as bridge_mod
-from predcomp.sim.cosim import TIMING_COLUMNS, run_scenario
+from predcomp.sim.cosim import run_scenario
+from predcomp.sim.records import TIMING_COLUMNS
 
 pytestmark = pytest.mark.sumo
 

@@ -1,4 +1,5 @@
-"""Tests of predcomp.control.mpc against an independent simulation of the linear bicycle model.
+"""Tests of predcomp.control.mpc and its model (predcomp.control.prediction_model) against an
+independent simulation of the linear bicycle model.
 
 The simulation below is written from the textbook equations (Rajamani 2012 §2.3,
 linear tyres, per-axle stiffness, first-order steering lag) and integrated with
@@ -15,11 +16,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from predcomp.control.mpc import (
-    MpcConfig,
-    MpcResult,
-    PathTrackingMpc,
-    PredictionDisturbance,
+from predcomp.control.mpc import MpcConfig, MpcResult, PathTrackingMpc, PredictionDisturbance
+from predcomp.control.prediction_model import (
     continuous_model,
     discretise,
     lateral_prediction_error_m,
@@ -591,7 +589,7 @@ def test_zoh_envelope_tracks_the_half_dlc_no_worse_than_euler():
     from pathlib import Path
 
     from predcomp.scenario import load_scenario
-    from predcomp.sim.cosim import make_driver
+    from predcomp.sim.driver import make_driver
 
     root = Path(__file__).resolve().parents[1]
     sc = load_scenario(root / "scenarios" / "paper_dlc_half_75kmh.toml")
@@ -613,7 +611,7 @@ def test_zoh_envelope_tracks_the_half_dlc_no_worse_than_euler():
 def test_exact_step_equals_the_formed_van_loan_exponential(vx_mps):
     """`_exact_step` (exponential action, used by `model_one_step`) against scipy's expm of
     `discretise` "zoh", from walking speed (|Ac T| >> 1: the step is split) to 160 km/h."""
-    from predcomp.control.mpc import _exact_step
+    from predcomp.control.prediction_model import _exact_step
 
     rng = np.random.default_rng(7)
     cfg = MpcConfig()
@@ -639,7 +637,7 @@ def _dlc_trace(monkeypatch_full: bool, monkeypatch, vehicle: str = "d_class_seda
     """(lateral error, steering) of the mismatched MPC on the half DLC at 60 km/h, and how
     many solves went to the QP without the envelope rows."""
     from predcomp.control.controllers import make_controller
-    from predcomp.sim.cosim import EgoDriver
+    from predcomp.sim.driver import EgoDriver
     from predcomp.vehicle import vehicles
     from predcomp.vehicle.bicycle import ModelMismatch
 
