@@ -590,7 +590,7 @@ class _FakeApi:
 )  # fmt: skip
 def test_invalid_values_from_sumo_raise(bad: dict[int, object]) -> None:
     """INVALID_DOUBLE_VALUE / non-finite getter results become SumoError (fake backend)."""
-    from predcomp.sim import sumo_bridge as sb
+    from predcomp.sim.sumo_bridge import bridge as sb
 
     bridge = sb.SumoBridge(_FakeApi(bad), "traci", ["sumo"], SumoOptions(), _token=sb._START_TOKEN)
     bridge._ego = sb._EgoState("ego", 4.6, 1.8, present=True)

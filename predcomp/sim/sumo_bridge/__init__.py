@@ -1,0 +1,41 @@
+"""The bridge to SUMO (step 1 of the split: the module moved here unchanged)."""
+
+from predcomp.sim.sumo_bridge.bridge import (
+    INVALID_DOUBLE_VALUE,
+    NO_NEIGHBOUR,
+    CollisionRecord,
+    EgoObservation,
+    InvalidEgoState,
+    NearbyVehicle,
+    Neighbour,
+    StepReport,
+    SumoBridge,
+    SumoOptions,
+    VehicleSnapshot,
+    cg_from_front_bumper,
+    classify_neighbours,
+    front_bumper_from_cg,
+    nav_deg_to_yaw,
+    sumo_binary,
+    yaw_to_nav_deg,
+)
+
+__all__ = [
+    "INVALID_DOUBLE_VALUE",
+    "NO_NEIGHBOUR",
+    "CollisionRecord",
+    "EgoObservation",
+    "InvalidEgoState",
+    "NearbyVehicle",
+    "Neighbour",
+    "StepReport",
+    "SumoBridge",
+    "SumoOptions",
+    "VehicleSnapshot",
+    "cg_from_front_bumper",
+    "classify_neighbours",
+    "front_bumper_from_cg",
+    "nav_deg_to_yaw",
+    "sumo_binary",
+    "yaw_to_nav_deg",
+]
