@@ -590,10 +590,11 @@ class _FakeApi:
 )  # fmt: skip
 def test_invalid_values_from_sumo_raise(bad: dict[int, object]) -> None:
     """INVALID_DOUBLE_VALUE / non-finite getter results become SumoError (fake backend)."""
-    from predcomp.sim.sumo_bridge import bridge as sb
+    from predcomp.sim.sumo_bridge.base import _START_TOKEN
+    from predcomp.sim.sumo_bridge.records import _EgoState
 
-    bridge = sb.SumoBridge(_FakeApi(bad), "traci", ["sumo"], SumoOptions(), _token=sb._START_TOKEN)
-    bridge._ego = sb._EgoState("ego", 4.6, 1.8, present=True)
+    bridge = SumoBridge(_FakeApi(bad), "traci", ["sumo"], SumoOptions(), _token=_START_TOKEN)
+    bridge._ego = _EgoState("ego", 4.6, 1.8, present=True)
     with pytest.raises(SumoError, match="invalid state"):
         bridge.ego_observation()
     bridge._closed = True
