@@ -53,6 +53,8 @@ PUBLIC = {
     "SumoOptions": "predcomp.sim.sumo_bridge",
     "run_scenario": "predcomp.sim.cosim",
     "RunResult": "predcomp.sim.cosim",
+    "Outcome": "predcomp.sim.records",
+    "EgoDriver": "predcomp.sim.driver",
     "TakeOver": "predcomp.sim.plugin",
     # experiments
     "plan_batch": "predcomp.experiments.batch_plan",
