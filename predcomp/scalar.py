@@ -1,4 +1,4 @@
-"""Scalar look-ups on sampled curves for the per-step hot path.
+"""Scalar helpers for the per-step hot path: look-ups on sampled curves, angle wrapping.
 
 `numpy.interp` and `numpy.searchsorted` on one scalar spend most of their time in their
 Python wrappers (argument conversion, dtype dispatch): a few microseconds each, a dozen
@@ -7,6 +7,8 @@ numpy's bit for bit; inputs must be 1-d float64 arrays (the paths' samples are).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -29,3 +31,8 @@ def interp_many(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
 def index_at(xp: np.ndarray, x: float) -> int:
     """``int(numpy.searchsorted(xp, x))`` (side ``"left"``)."""
     return int(xp.searchsorted(x))
+
+
+def wrap_angle_rad(angle: float) -> float:
+    """``angle`` wrapped to [-pi, pi), rad (Python floats: no numpy call)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi

@@ -22,14 +22,11 @@ import scipy.linalg
 
 from predcomp.errors import UsageError
 from predcomp.road.course import HorizonReference
+from predcomp.scalar import wrap_angle_rad
 from predcomp.vehicle.bicycle import BicycleParams
 from predcomp.vehicle.state import VehicleState
 
 logger = logging.getLogger(__name__)
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _project(ref: HorizonReference, x: float, y: float) -> tuple[float, float, float, float]:
@@ -59,7 +56,7 @@ def _project(ref: HorizonReference, x: float, y: float) -> tuple[float, float, f
     seg_h = math.atan2(dy[i], dx[i])
     lat = -math.sin(seg_h) * (x - qx[i]) + math.cos(seg_h) * (y - qy[i])
     tc = min(max(ti, 0.0), 1.0)
-    h = float(ref.heading_rad[i]) + tc * _wrap(float(ref.heading_rad[i + 1]) - float(ref.heading_rad[i]))
+    h = float(ref.heading_rad[i]) + tc * wrap_angle_rad(float(ref.heading_rad[i + 1]) - float(ref.heading_rad[i]))
     k = float(ref.curvature_1pm[i]) + tc * (float(ref.curvature_1pm[i + 1]) - float(ref.curvature_1pm[i]))
     seg_len = np.sqrt(seg2)
     along = float(seg_len[:i].sum() + ti * seg_len[i])
@@ -168,7 +165,7 @@ class PurePursuit:
         ld = math.hypot(gx - rx, gy - ry)
         if ld <= 1e-9:
             return 0.0
-        alpha = _wrap(math.atan2(gy - ry, gx - rx) - state.yaw_rad)
+        alpha = wrap_angle_rad(math.atan2(gy - ry, gx - rx) - state.yaw_rad)
         delta = math.atan(2.0 * self.wheelbase_m * math.sin(alpha) / ld)  # Coulter 1992: γ = 2 sin α / L_d
         return min(max(delta, -self.steer_max_rad), self.steer_max_rad)
 
@@ -295,7 +292,7 @@ class Stanley:
         fx = state.x_m + self.cg_to_front_m * math.cos(state.yaw_rad)
         fy = state.y_m + self.cg_to_front_m * math.sin(state.yaw_rad)
         e_fa, h, kappa, _ = _project(ref, fx, fy)
-        psi_e = _wrap(state.yaw_rad - h)
+        psi_e = wrap_angle_rad(state.yaw_rad - h)
         v = state.vx_mps
         denom = self.softening_mps + abs(v)
         if denom <= 0.0:

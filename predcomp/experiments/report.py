@@ -31,13 +31,13 @@ from predcomp.experiments.stats import (
     paired_differences,
     summarise_pairs,
 )
+from predcomp.sim.records import COMPLETED
 
 logger = logging.getLogger(__name__)
 
 REPORT_FILE = "report.md"
 FIGURES_DIR = "figures"
 BASELINE = "mpc"
-COMPLETED = "completed"
 # Columns of metrics.csv before the sweep keys (see predcomp.experiments.batch_store.PARAM_COLUMNS).
 _PARAMS = ("run_id", "scenario", "road_type", "controller", "context", "seed")
 _CONTEXT_ORDER = ("scenario", "free", "light", "dense", "lead_brake", "cut_in", "overtake", "evasive", "merge")

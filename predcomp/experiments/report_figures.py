@@ -25,12 +25,12 @@ import numpy as np
 import pandas as pd
 
 from predcomp.experiments import stats
+from predcomp.sim.records import COMPLETED
 
 logger = logging.getLogger(__name__)
 
 FIGURES_DIR = "figures"
 BASELINE = stats.BASELINE
-COMPLETED = stats.COMPLETED
 #: Geometric path followers: no MPC, no estimate; their errors are clipped where they
 #: would hide the MPC stacks.
 GEOMETRIC = ("pure-pursuit", "stanley")

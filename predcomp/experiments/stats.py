@@ -25,8 +25,9 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from predcomp.sim.records import COMPLETED
+
 BASELINE = "mpc"
-COMPLETED = "completed"
 #: Below this baseline RMS lateral error a percentage means nothing (millimetres), m.
 PERCENT_FLOOR_M = 0.02
 #: Confidence level of every interval.

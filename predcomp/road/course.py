@@ -17,7 +17,7 @@ import numpy as np
 from predcomp.errors import UsageError
 from predcomp.road.reference import DoubleLaneChange, LaneChange, LateralOffset, OffsetSum, apply_offset
 from predcomp.road.road import LANE_END_BLEND, NetInfo, ReferencePath
-from predcomp.scalar import index_at, interp_at
+from predcomp.scalar import index_at, interp_at, wrap_angle_rad
 from predcomp.vehicle.state import VehicleState
 
 GRAVITY_MPS2 = 9.81
@@ -26,10 +26,6 @@ GRAVITY_MPS2 = 9.81
 LAT_ACCEL_FRICTION_SHARE = 0.5
 # Deceleration assumed when slowing down for a curve ahead (comfortable braking).
 CURVE_DECEL_MPS2 = 2.0
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -157,7 +153,7 @@ class Course:
         x, y, heading, curvature = self.path.interpolate(stations)
         ref = HorizonReference(x_m=x, y_m=y, heading_rad=heading, curvature_1pm=curvature,
                                lateral_error_m=lat,
-                               heading_error_rad=_wrap(state.yaw_rad - float(heading[0])))
+                               heading_error_rad=wrap_angle_rad(state.yaw_rad - float(heading[0])))
         return ref, s0
 
 
