@@ -8,6 +8,7 @@ functions included), so a cycle hidden behind a function-level import fails here
 from __future__ import annotations
 
 import ast
+import functools
 import importlib
 import inspect
 from pathlib import Path
@@ -36,6 +37,11 @@ MAX_LINES = 850
 SUMO_API_MODULES = ("predcomp.sim.sumo_bridge", "predcomp.experiments.bench_loop")
 
 
+def within(module: str, package: str) -> bool:
+    """``module`` is ``package`` or inside it."""
+    return module == package or module.startswith(package + ".")
+
+
 def module_files() -> dict[str, Path]:
     out = {}
     for path in PACKAGE.rglob("*.py"):
@@ -44,10 +50,16 @@ def module_files() -> dict[str, Path]:
     return out
 
 
+@functools.cache
+def import_nodes(path: Path) -> tuple[ast.Import | ast.ImportFrom, ...]:
+    """Every import statement of ``path``, lazy ones inside functions included (parsed once)."""
+    return tuple(n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, (ast.Import, ast.ImportFrom)))
+
+
 def imported_modules(path: Path, known: dict[str, Path]) -> set[str]:
     """The predcomp modules ``path`` imports (``from pkg import sub`` counts as ``pkg.sub``)."""
     found = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in import_nodes(path):
         if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             for alias in node.names:
                 sub = f"{node.module}.{alias.name}"
@@ -59,7 +71,7 @@ def imported_modules(path: Path, known: dict[str, Path]) -> set[str]:
 
 def layer_of(module: str) -> int:
     for i, prefixes in enumerate(LAYERS):
-        if any(module == p or module.startswith(p + ".") for p in prefixes):
+        if any(within(module, p) for p in prefixes):
             return i
     raise AssertionError(f"{module} is in no layer: add it to LAYERS")
 
@@ -113,23 +125,22 @@ def test_private_names_stay_inside_their_package():
     offenders = []
     for module, path in module_files().items():
         package = module.rsplit(".", 1)[0] if path.name != "__init__.py" else module
-        for node in ast.walk(ast.parse(path.read_text())):
+        for node in import_nodes(path):
             if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("predcomp"):
                 source_package = node.module.rsplit(".", 1)[0]
                 offenders += [f"{module}: {node.module}.{a.name}" for a in node.names
                               if a.name.startswith("_") and not a.name.startswith("__")
-                              and not (package + ".").startswith(source_package + ".")]
+                              and not within(package, source_package)]
     assert offenders == []
 
 
 def test_only_the_bridge_imports_libsumo_or_traci():
     offenders = []
     for module, path in module_files().items():
-        if any(module == m or module.startswith(m + ".") for m in SUMO_API_MODULES):
+        if any(within(module, m) for m in SUMO_API_MODULES):
             continue
-        for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+        for node in import_nodes(path):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
             offenders += [f"{module}: {n}" for n in names if n.split(".")[0] in ("libsumo", "traci")]
     assert offenders == []
 
@@ -200,5 +211,5 @@ def test_the_readme_table_names_every_module_in_its_folder():
         if path.name != "__main__.py":
             actual.setdefault(folder, set()).add(path.stem)
     # predcomp/'s row lists its modules; the top-level subpackages have rows of their own
-    actual[""] -= {"road", "vehicle", "control", "learning", "sim", "experiments"}
+    actual[""] -= {init.parent.name for init in PACKAGE.glob("*/__init__.py")}
     assert readme_module_table() == actual
