@@ -19,6 +19,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
+from predcomp.scalar import wrap_angle_rad
 from predcomp.vehicle.bicycle import BicycleParams
 from predcomp.vehicle.state import VehicleState
 
@@ -66,7 +67,7 @@ def prediction_error(actual: VehicleState, predicted: VehicleState) -> np.ndarra
 def _wrap(angle):
     """Wrap an angle (scalar or array), rad, to [-pi, pi)."""
     if type(angle) is float:  # the per-step scalar: Python's % is numpy's mod, without its overhead
-        return (angle + math.pi) % (2.0 * math.pi) - math.pi
+        return wrap_angle_rad(angle)
     out = np.mod(np.asarray(angle, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
     return float(out) if out.ndim == 0 else out
 
