@@ -31,7 +31,7 @@ from predcomp.control.mpc import MpcConfig
 from predcomp.control.qp import QP_SOLVERS
 from predcomp.errors import ScenarioError, UsageError
 from predcomp.tomlcheck import REQUIRED as _REQUIRED
-from predcomp.tomlcheck import Table, did_you_mean, read_toml_file, repo_root
+from predcomp.tomlcheck import Table, candidate_paths, did_you_mean, read_toml_file
 from predcomp.vehicle.bicycle import ModelMismatch
 from predcomp.vehicle.vehicle_file import resolve_vehicle
 from predcomp.vehicle.vehicles import DEFAULT_PRESET, VehicleParams, preset
@@ -187,10 +187,7 @@ def _resolve_file(raw: str, source: Path) -> tuple[Path | None, list[Path]]:
     path = Path(raw)
     if path.is_absolute():
         return (path if path.is_file() else None), [path]
-    tried = [source.parent / path]
-    root = repo_root(source.parent.resolve())
-    if root is not None:
-        tried.append(root / path)
+    tried = candidate_paths(path, source.parent)
     for candidate in tried:
         if candidate.is_file():
             return candidate.resolve(), tried

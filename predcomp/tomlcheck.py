@@ -196,3 +196,16 @@ def repo_root(start: Path) -> Path | None:
         if (folder / "pyproject.toml").is_file() or (folder / "sumo_nets").is_dir():
             return folder
     return None
+
+
+def candidate_paths(raw: str | Path, folder: Path) -> list[Path]:
+    """Where a configuration file's relative path ``raw`` may be: in ``folder`` (the naming
+    file's), then at the repository root (`repo_root`); an absolute path as given."""
+    path = Path(raw)
+    if path.is_absolute():
+        return [path]
+    tried = [folder / path]
+    root = repo_root(folder.resolve())
+    if root is not None and root / path not in tried:
+        tried.append(root / path)
+    return tried

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from predcomp.errors import UsageError, VehicleFileError
-from predcomp.tomlcheck import Table, did_you_mean, read_toml_file, repo_root
+from predcomp.tomlcheck import Table, candidate_paths, did_you_mean, read_toml_file
 from predcomp.vehicle.tire import TyreParams
 from predcomp.vehicle.vehicles import PRESET_NAMES, VehicleParams, describe, preset
 
@@ -277,15 +277,9 @@ def read_vehicle_file(path: Path, display: str | None = None) -> tuple[VehiclePa
 def _candidates(raw: str | Path, relative_to: Path | None) -> list[Path]:
     """Where a vehicle file may be: beside ``relative_to`` (a file or folder), then the
     repository root (as a scenario's net); without ``relative_to`` the path as given."""
-    path = Path(raw)
-    if path.is_absolute() or relative_to is None:
-        return [path]
-    folder = relative_to if relative_to.is_dir() else relative_to.parent
-    tried = [folder / path]
-    root = repo_root(folder.resolve())
-    if root is not None and root / path not in tried:
-        tried.append(root / path)
-    return tried
+    if relative_to is None:
+        return [Path(raw)]
+    return candidate_paths(raw, relative_to if relative_to.is_dir() else relative_to.parent)
 
 
 def resolve_vehicle(spec: str | Path, relative_to: Path | None = None) -> tuple[str, VehicleParams | None, list[str]]:
