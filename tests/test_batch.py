@@ -214,7 +214,6 @@ def test_local_pool_gives_identical_metrics_csv(plan, reference, tmp_path):
 
 
 def test_dask_local_cluster_gives_identical_metrics_csv(plan, reference, tmp_path):
-    pytest.importorskip("distributed")
     result = run_batch(plan, tmp_path, executor="dask", workers=2)
     assert result.ran == len(plan.runs) and result.failed == 0
     assert (tmp_path / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()

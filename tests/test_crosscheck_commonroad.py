@@ -85,11 +85,10 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("vehiclemodels")
-import commonroad_reference as cr  # noqa: E402  (tests/ helper; needs vehiclemodels)
+import commonroad_reference as cr  # tests/ helper; needs vehiclemodels (the test extra installs it)
 
-from predcomp.vehicle.plant import Plant, SpeedController  # noqa: E402
-from predcomp.vehicle.vehicles import bicycle_params  # noqa: E402
+from predcomp.vehicle.plant import Plant, SpeedController
+from predcomp.vehicle.vehicles import bicycle_params
 
 SPEEDS = (20.0, 30.0)
 SETS = (1, 2)

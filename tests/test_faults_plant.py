@@ -52,7 +52,7 @@ def _scenario(tmp_path: Path, name: str, *, duration=3.0, vehicle="d_class_sedan
 @pytest.fixture
 def sumo_calls(monkeypatch):
     """Every (x, y, angle) moveToXY and every setSpeed value the run sends to libsumo."""
-    libsumo = pytest.importorskip("libsumo")
+    import libsumo  # a dependency: a missing one must fail, not skip
     calls: dict[str, list] = {"move": [], "speed": []}
     move, set_speed = libsumo.vehicle.moveToXY, libsumo.vehicle.setSpeed
 

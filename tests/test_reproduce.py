@@ -47,7 +47,9 @@ def folders(tmp_path_factory):
                          "half_": scenario(tests, "test_half", 20.8333, 8.0, 0.5)}
 
 
-def test_small_reproduce_writes_the_comparison(folders):
+@pytest.fixture(scope="module")
+def small_reproduce(folders):
+    """A small reproduce on the short scenarios: (its folder, its result)."""
     root, train, tests = folders
     out = root / "out"
     settings = ReproduceSettings(
@@ -58,7 +60,11 @@ def test_small_reproduce_writes_the_comparison(folders):
         regime_grid=((0.25, 50.0),), robust_runs=2, workers=1,
         tuning_grid={"r_steer_rate": (50.0, 200.0), "horizon_steps": (25,)},
         robust_conditions=(robust.Condition("half_perturbed", "test", tests["half_"]),))
-    result = reproduce(out, settings)
+    return out, reproduce(out, settings)
+
+
+def test_small_reproduce_writes_the_comparison(small_reproduce):
+    out, result = small_reproduce
     data = json.loads((out / "paper_comparison.json").read_text())
     required = ["elm_test_rmse_m", "bp_test_rmse_m", "linear_test_rmse_m", "elm_test_r2",
                 "elm_runwise_r2", "elm_train_s", "bp_train_s"]
@@ -146,16 +152,14 @@ def test_cli_collect_train_run_with_model(folders, tmp_path, capsys):
     assert metrics["controller"] == "mpc+elm" and "comp_gated_steps" in metrics
 
 
-def test_run_without_or_with_a_wrong_model_exits_2(folders, tmp_path, capsys):
+def test_run_without_or_with_a_wrong_model_exits_2(folders, small_reproduce, tmp_path, capsys):
     root, train, tests = folders
     assert main(["run", str(tests["half_"]), "--controller", "mpc+elm", "--out", str(tmp_path / "a")]) == 2
     assert "needs a trained elm model" in capsys.readouterr().err
     assert main(["run", str(tests["half_"]), "--controller", "mpc+elm", "--model",
                  str(tmp_path / "nope.npz"), "--out", str(tmp_path / "b")]) == 2
     assert "model file not found" in capsys.readouterr().err
-    inv = root / "out" / "elm-invariant.npz"  # written by the small reproduce
-    if not inv.is_file():
-        pytest.skip("needs the reproduce test's output")
+    inv = small_reproduce[0] / "elm-invariant.npz"
     sc = scenario(tmp_path, "wrong_fs", 20.8333, 8.0, 0.5,
                   f'[estimator]\nmodel_file = "{inv}"\nfeatures = "paper"\n')
     assert main(["run", str(sc), "--controller", "mpc+elm", "--out", str(tmp_path / "c")]) == 2

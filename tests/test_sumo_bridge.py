@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from predcomp.errors import SumoError, UsageError
+from predcomp.road.nets import find_netconvert
 from predcomp.sim.sumo_bridge import (
     INVALID_DOUBLE_VALUE,
     SumoBridge,
@@ -45,18 +45,8 @@ DT = 0.05
 
 
 def _netconvert() -> str:
-    try:
-        import sumo
-
-        cand = Path(sumo.SUMO_HOME) / "bin" / "netconvert"
-        if cand.is_file():
-            return str(cand)
-    except ImportError:
-        pass
-    found = shutil.which("netconvert")
-    if not found:
-        pytest.skip("netconvert not available")
-    return found
+    """netconvert from the eclipse-sumo wheel (a dependency): missing, it fails loudly."""
+    return str(find_netconvert())
 
 
 @pytest.fixture(scope="module")
