@@ -196,21 +196,38 @@ def _cmd_run(args: argparse.Namespace) -> int:
         problems = [p for sc in scenarios for p in model_feature_problems(sc, by_path)]
         if problems:
             raise ScenarioError(problems)
-    if args.gui:
+    watch = _watch_settings(args)
+    if watch is not None:
         _require_display()
     out = Path(args.out)
     single = len(scenarios) == 1 and len(controllers) == 1
     failures = sumo_errors = 0
     for sc in scenarios:
         for name in controllers:
-            result = run_scenario(sc, name, seed=args.seed, gui=args.gui, backend=args.backend,
-                                  estimators=estimators)
+            watcher = None
+            if watch is not None:
+                from predcomp.sim.watch import Watcher
+
+                watcher = Watcher(watch)
+            result = run_scenario(sc, name, seed=args.seed, backend=args.backend,
+                                  estimators=estimators, watch=watcher)
             run_dir = out if single else out / f"{sc.name}__{name}"
             write_run(run_dir, result.trace, result.metrics)
             print(_summary_line(result.metrics))
             if result.outcome.status != COMPLETED:
                 failures += 1
                 print(f"    {result.outcome.reason}")
+            if watcher is not None:
+                print(f"    {watcher.summary()}")
+            if result.window is not None:
+                print("    sumo-gui stays open: close its window to go on (--gui-quit closes it at the end)",
+                      flush=True)
+                try:
+                    result.window.wait()
+                finally:  # interrupted: close the window too
+                    if result.window.poll() is None:
+                        result.window.kill()
+                        result.window.wait()
             if result.outcome.status == "sumo_error":
                 sumo_errors += 1
     print(f"results in {out}/" + ("" if single else "<scenario>__<controller>/") +
@@ -219,6 +236,36 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"{sumo_errors} run(s) ended with a SUMO error", file=sys.stderr)
         return 1
     return 1 if failures and args.strict else 0
+
+
+def _watch_settings(args: argparse.Namespace):
+    """The `predcomp.sim.watch.WatchSettings` of ``run``'s --gui options, or None without --gui."""
+    from pathlib import Path
+
+    from predcomp.errors import UsageError
+
+    given = [flag for flag, value in (("--gui-speed", args.gui_speed), ("--gui-quit", args.gui_quit),
+                                      ("--gui-screenshot", args.gui_screenshot)) if value not in (None, False)]
+    if not args.gui:
+        if given:
+            raise UsageError(f"{given[0]} needs --gui")
+        return None
+    from predcomp.sim.watch import WatchSettings
+
+    speed = 1.0 if args.gui_speed is None else args.gui_speed
+    if not speed > 0:  # NaN too
+        raise UsageError(f"--gui-speed: must be > 0 (multiples of real time), got {args.gui_speed}")
+    period = args.gui_screenshot_period_s
+    if not (period > 0 and period < float("inf")):
+        raise UsageError(f"--gui-screenshot-period-s: must be > 0 s, got {period}")
+    shots = None
+    if args.gui_screenshot is not None:
+        shots = Path(args.gui_screenshot)
+        if shots.exists() and not shots.is_dir():
+            raise UsageError(f"--gui-screenshot: {shots} exists and is not a folder")
+        shots.mkdir(parents=True, exist_ok=True)  # a path the OS refuses exits 2 (main)
+    return WatchSettings(speed=speed, quit_at_end=args.gui_quit, screenshot_dir=shots,
+                         screenshot_period_s=period)
 
 
 def _require_display() -> None:
@@ -460,7 +507,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="SUMO seed (default: the scenario's)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="results folder (several runs: one sub-folder each)")
-    p.add_argument("--gui", action="store_true", help="watch in sumo-gui (TraCI backend)")
+    p.add_argument("--gui", action="store_true",
+                   help="watch in sumo-gui (TraCI backend): real time, the view follows the ego, the "
+                        "reference ahead (green), the MPC's predicted path (blue) and a compensated "
+                        "stack's correction (orange / white) drawn; the window stays open at the end")
+    p.add_argument("--gui-speed", type=float, default=None, metavar="X",
+                   help="with --gui: playback speed, multiples of real time (default 1; inf = as fast as it draws)")
+    p.add_argument("--gui-quit", action="store_true",
+                   help="with --gui: close sumo-gui when the run ends (scripts)")
+    p.add_argument("--gui-screenshot", metavar="DIR", default=None,
+                   help="with --gui: save sumo-gui screenshots DIR/frame_<step>.png")
+    p.add_argument("--gui-screenshot-period-s", type=float, default=1.0, metavar="S",
+                   help="with --gui-screenshot: simulated time between screenshots (default 1 s)")
     p.add_argument("--backend", choices=("libsumo", "traci"), default=None,
                    help="SUMO backend (default libsumo; traci with --gui)")
     p.add_argument("--strict", action="store_true",

@@ -198,10 +198,41 @@ def _reported_prediction(mpc: PathTrackingMpc, state: VehicleState, ref: Horizon
     return model_one_step(mpc, state, ref, r.steer_rad, reference)
 
 
+#: Names of the paths `plan_paths` may return: the reference over the horizon, the MPC's
+#: predicted path, and for a compensated stack the prediction with the feedforward's
+#: compensation held (``compensated``) or, for an injecting stack, the MPC's model without
+#: the injected estimate (``uncorrected``: the MPC's own prediction is the corrected one).
+PLAN_PATHS = ("reference", "prediction", "compensated", "uncorrected")
+
+
+def reference_xy(ref: HorizonReference) -> np.ndarray:
+    """The horizon reference's stations, world frame, m: (Np + 1, 2)."""
+    return np.column_stack((ref.x_m, ref.y_m))
+
+
+def predicted_xy(mpc: PathTrackingMpc, states: np.ndarray, state: VehicleState,
+                 ref: HorizonReference) -> np.ndarray:
+    """Predicted CG positions of `PathTrackingMpc.planned_states`, world frame, m: (Np + 1, 2).
+
+    In the path frame the QP predicts the lateral error at the reference's stations, so the
+    point k is station k moved by the predicted e_y along the path's left normal; in the
+    global frame it is the model's own world position.
+    """
+    if mpc.config.frame == "path":
+        h, ey = ref.heading_rad, states[:, 3]  # z = (X, Y, yaw, e_y, ...)
+        return np.column_stack((ref.x_m - np.sin(h) * ey, ref.y_m + np.cos(h) * ey))
+    return np.column_stack((state.x_m + states[:, 0], state.y_m + states[:, 1]))
+
+
 class Controller(Protocol):
     name: str
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput: ...
+
+    def plan_paths(self) -> dict[str, np.ndarray]:
+        """The last step's paths by name (`PLAN_PATHS`), world frame, (n, 2) m; empty
+        before the first step."""
+        ...
 
 
 class MpcStack:
@@ -217,9 +248,22 @@ class MpcStack:
         self.name = name
         self.mpc = PathTrackingMpc(model, config)
         self.error_reference = error_reference
+        self._last: tuple[VehicleState, HorizonReference] | None = None
+
+    def plan_paths(self) -> dict[str, np.ndarray]:
+        """The reference and the MPC's predicted path of the last step (`PLAN_PATHS`)."""
+        if self._last is None:
+            return {}
+        state, ref = self._last
+        out = {"reference": reference_xy(ref)}
+        states = self.mpc.planned_states()
+        if states is not None:
+            out["prediction"] = predicted_xy(self.mpc, states, state, ref)
+        return out
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
         t0 = time.perf_counter()
+        self._last = (state, ref)
         r = self.mpc.step(state, ref)
         predicted = _reported_prediction(self.mpc, state, ref, r, self.error_reference)
         return ControlOutput(
@@ -235,9 +279,15 @@ class GeometricStack:
     def __init__(self, name: str, law: PurePursuit | Stanley):
         self.name = name
         self.law = law
+        self._ref: HorizonReference | None = None
+
+    def plan_paths(self) -> dict[str, np.ndarray]:
+        """The reference of the last step (a geometric law predicts nothing)."""
+        return {} if self._ref is None else {"reference": reference_xy(self._ref)}
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
         t0 = time.perf_counter()
+        self._ref = ref
         steer = float(self.law.step(state, ref))
         if not math.isfinite(steer):  # non-finite state: hold the actuator where it is
             steer = state.steer_rad
@@ -293,11 +343,33 @@ class CompensatedStack:
             kd_rad_s_per_m=compensator.kd if compensator.kind == "pid" else 0.0,
             limit_rad=compensator.limit_rad), config.dt_s)
         self._context: StepContext | None = None
+        self._last: tuple[VehicleState, HorizonReference, float] | None = None  # state, ref, u_c
         self.gated_steps = 0  # steps outside the training envelope (estimate faded)
         self.slip_gated_steps = 0  # steps with the slip gate below 1
 
     def observe(self, context: StepContext) -> None:
         self._context = context
+
+    def plan_paths(self) -> dict[str, np.ndarray]:
+        """The reference, the MPC's predicted path and the learned correction's path of the
+        last step (`PLAN_PATHS`): feedforward, the MPC's model with the compensation u_c
+        held over the horizon (``compensated``); injection, the MPC's plan in its model
+        without the injected estimate (``uncorrected``)."""
+        if self._last is None:
+            return {}
+        state, ref, u_c = self._last
+        out = {"reference": reference_xy(ref)}
+        states = self.mpc.planned_states()
+        if states is None:
+            return out
+        out["prediction"] = predicted_xy(self.mpc, states, state, ref)
+        if self.mode == "injection":
+            other = self.mpc.planned_states(with_disturbance=False)
+            out["uncorrected"] = predicted_xy(self.mpc, other, state, ref)
+        else:
+            other = self.mpc.planned_states(input_offset_rad=u_c)
+            out["compensated"] = predicted_xy(self.mpc, other, state, ref)
+        return out
 
     def _estimate(self) -> tuple[dict[str, float], float]:
         """(e_hat by target name, gate weight) from this step's features."""
@@ -355,6 +427,7 @@ class CompensatedStack:
             if kp != 0.0 or self.spec.kind == "pid":
                 u_c = self.feedforward.step(e_lat, kp)
         predicted = _reported_prediction(self.mpc, state, ref, r, self.error_reference)
+        self._last = (state, ref, u_c)
         return ControlOutput(
             steer_cmd_rad=r.steer_rad + u_c, steer_mpc_rad=r.steer_rad, steer_comp_rad=u_c,
             predicted_next=predicted, qp_status=r.qp_status, fallback=r.used_fallback, degraded=r.degraded,

@@ -42,6 +42,7 @@ from predcomp.control.prediction_model import (
     _euler,
     _model_kernel,
     _wrap,
+    rollout,
     _zoh,
 )
 from predcomp.control.qp import QP_SOLVERS, QpResult, QpSettings, QpSolver
@@ -524,6 +525,7 @@ class PathTrackingMpc:
         self._lin_key: bytes | None = None  # linearisation cache (discrete_model)
         self._lin_cont: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._lin_disc: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._plan: tuple | None = None
 
     def discrete_model(
         self, state: VehicleState, *, path_heading_error_rad: float, lateral_error_m: float,
@@ -754,6 +756,8 @@ class PathTrackingMpc:
         u_m = min(max(u_prev + du0, -umax), umax)
         self._du_seq = du_seq
         self._u_prev = u_m
+        # what `planned_states` rolls out (valid until the next step; nothing is copied)
+        self._plan = (Ad, Bd, Ed, z0, dz, kappa, u_prev, du_seq) if zw is not None else None
         if zw is not None and bw is not None:
             # one step of the MPC's own discretised model, world frame (z_w = X, Y, yaw, vy, r[, δ])
             zn = zw + bw * u_m
@@ -774,6 +778,33 @@ class PathTrackingMpc:
             qp_status=qp_res.status if qp_res is not None else "not_run", du_sequence_rad=du_seq,
             envelope_dropped=envelope_dropped, degraded=used_fallback or envelope_dropped,
         )
+
+    def planned_states(self, *, with_disturbance: bool = True, input_offset_rad: float = 0.0) -> np.ndarray | None:
+        """The model states the last `step` predicts over its horizon (the plan, for display).
+
+        Parameters
+        ----------
+        with_disturbance
+            Keep the step's `PredictionDisturbance` (False: the model alone).
+        input_offset_rad
+            Added to every planned input (e.g. a feedforward compensation held), rad.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            (Np + 1, 8) full states (`prediction_model.rollout`) for the inputs u_m(t-1) plus
+            the cumulated planned increments, held after Nc, within the steering bound;
+            None when the last step built no QP (rejected inputs) or after `reset`.
+        """
+        if self._plan is None:
+            return None
+        Ad, Bd, Ed, z0, dz, kappa, u_prev, du_seq = self._plan
+        cfg = self.config
+        u = np.empty(cfg.horizon_steps)
+        u[:du_seq.size] = u_prev + np.cumsum(np.clip(du_seq, -self._du_max, self._du_max))
+        u[du_seq.size:] = u[du_seq.size - 1]
+        u = np.clip(u + input_offset_rad, -cfg.steer_max_rad, cfg.steer_max_rad)
+        return rollout(Ad, Bd, Ed, z0, dz if with_disturbance else self._zero_dz, kappa, u)
 
     def _solve_without_envelope(self, q, l, u, Px, x0, y0) -> QpResult:
         """This step's QP without the envelope rows (all data passed: never a stale solve);

@@ -234,3 +234,33 @@ def _exact_step(Ac, Bc, Ec, z0, u, w, dt_s, out):
                 break
         for a in range(n):
             z[a] = out[a]
+
+
+def rollout(Ad: np.ndarray, Bd: np.ndarray, Ed: np.ndarray, z0: np.ndarray, dz: np.ndarray,
+            curvature_1pm: np.ndarray, inputs_rad: np.ndarray) -> np.ndarray:
+    """The discretised model's states over a horizon: ``z[k+1] = Ad z[k] + Bd u[k] + Ed (1, κ[k]) + dz``.
+
+    Parameters
+    ----------
+    Ad, Bd, Ed
+        Discrete model (`discretise`), (8, 8), (8,), (8, 2).
+    z0
+        Initial full state (X, Y, yaw deviations, e_y, e_psi, vy, r, δ), SI units.
+    dz
+        Additive per-step disturbance on z (`predcomp.control.mpc.PredictionDisturbance`), (8,).
+    curvature_1pm
+        Path curvature of each step (at least ``len(inputs_rad)`` values), 1/m.
+    inputs_rad
+        Input of each step, rad.
+
+    Returns
+    -------
+    numpy.ndarray
+        (len(inputs_rad) + 1, 8): z0 then the state after each step.
+    """
+    n = len(inputs_rad)
+    z = np.empty((n + 1, z0.size))
+    z[0] = z0
+    for k in range(n):
+        z[k + 1] = Ad @ z[k] + Bd * inputs_rad[k] + Ed[:, 0] + Ed[:, 1] * curvature_1pm[k] + dz
+    return z

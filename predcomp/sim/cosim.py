@@ -11,6 +11,7 @@ metrics. The loop only produces records; `predcomp.experiments.results` writes t
 from __future__ import annotations
 
 import math
+import subprocess
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -24,16 +25,23 @@ from predcomp.sim.driver import EgoDriver, make_driver
 from predcomp.sim.metrics import interaction_metrics, tracking_metrics
 from predcomp.sim.records import COMPLETED, TRACE_COLUMNS, Outcome, ego_trace_sha256
 from predcomp.sim.session import EGO_ID, STALL_TIME_S, EgoSession, taken_over_driver
+from predcomp.sim.watch import Watcher
 
 
 @dataclass
 class RunResult:
-    """What `run_scenario` returns: the trace (one row per step) and the metrics."""
+    """What `run_scenario` returns: the trace (one row per step) and the metrics.
+
+    Watched in sumo-gui, also the `Watcher` (frames, screenshots) and, when its window was
+    left open, the sumo-gui process (``window``: wait for the user to close it, or kill it).
+    """
 
     trace: pd.DataFrame
     metrics: dict
     outcome: Outcome
     sumo_command: list[str] = field(default_factory=list)
+    watcher: Watcher | None = None
+    window: subprocess.Popen | None = None
 
 
 def _wait_for_take_over(sim, scenario: Scenario, controller: str,
@@ -52,7 +60,8 @@ def _wait_for_take_over(sim, scenario: Scenario, controller: str,
 
 def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | None = None,
                  gui: bool = False, backend: str | None = None,
-                 estimators: dict | None = None, stall_time_s: float = STALL_TIME_S) -> RunResult:
+                 estimators: dict | None = None, stall_time_s: float = STALL_TIME_S,
+                 watch: Watcher | None = None) -> RunResult:
     """Run one scenario with one controller stack in SUMO.
 
     Parameters
@@ -65,7 +74,8 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     seed
         SUMO seed; the scenario's when None.
     gui
-        Watch the run in sumo-gui (TraCI backend).
+        Watch the run in sumo-gui (TraCI backend), as the default `Watcher` shows it
+        (real time, window left open at the end) unless ``watch`` is given.
     backend
         ``"libsumo"`` or ``"traci"``; libsumo unless ``gui``.
     estimators
@@ -74,6 +84,8 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     stall_time_s
         How long the ego may stand still outside a queue before the run ends
         ``stalled``, s (`STALL_TIME_S`).
+    watch
+        How to show the run in sumo-gui (`predcomp.sim.watch.Watcher`); given, implies ``gui``.
 
     Returns
     -------
@@ -87,8 +99,13 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     seed = scenario.seed if seed is None else seed
     driver = None if scenario.ego.take_over else make_driver(scenario, controller,
                                                              estimators=estimators)
+    gui = gui or watch is not None
+    if gui and watch is None:
+        watch = Watcher()
     options = SumoOptions(step_length_s=scenario.control_period_s, seed=seed,
-                          lateral_resolution_m=scenario.sumo.lateral_resolution_m, gui=gui)
+                          lateral_resolution_m=scenario.sumo.lateral_resolution_m, gui=gui,
+                          gui_quit_on_end=watch.settings.quit_at_end if watch is not None else True,
+                          extra_args=watch.settings.sumo_args() if watch is not None else ())
     outcome = Outcome(COMPLETED, f"ran the full {scenario.duration_s:g} s")
     command: list[str] = []
     session: EgoSession | None = None
@@ -113,6 +130,9 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
         sim.step()
         plan.on_start(sim)
         session = EgoSession(sim, driver, scenario.ego.take_over or EGO_ID, stall_time_s=stall_time_s)
+        if watch is not None:
+            watch.begin(sim, session.ego_id, scenario.ego.speed_mps * scenario.mpc.horizon_steps
+                        * scenario.control_period_s)
         loop0 = time.perf_counter()
         for _ in range(scenario.steps):
             t0 = time.perf_counter()
@@ -121,10 +141,14 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
             plan.on_step(sim, obs)
             ended = session.drive(obs)
             if ended is None:
+                if watch is not None:
+                    watch.show(sim, session.driver.controller, session.driver.front_bumper_pose()[:2])
                 t0 = time.perf_counter()
                 report = sim.step()
                 sumo_s += time.perf_counter() - t0
                 ended = session.check(report)
+                if watch is not None:
+                    watch.pace(sim)
             if ended is not None:
                 outcome = ended
                 break
@@ -169,7 +193,8 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
         **{f"{part}_step_ms": 1e3 * cost / steps
            for part, cost in (driver.cost_s.items() if driver is not None else ())},
     }
-    return RunResult(trace=trace, metrics=metrics, outcome=outcome, sumo_command=command)
+    return RunResult(trace=trace, metrics=metrics, outcome=outcome, sumo_command=command,
+                     watcher=watch, window=sim.window if sim is not None else None)
 
 
 class _NoEgo(Exception):

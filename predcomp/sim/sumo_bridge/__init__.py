@@ -14,8 +14,9 @@ This file is the documented place of the public names; import them from here. Th
 submodules, each with one responsibility:
 
 - ``bridge``: `SumoBridge`, its life cycle (start, attach, close) and stepping;
-- ``ego``, ``observation``, ``other_vehicles``: the parts (mixins) `SumoBridge` combines:
-  the ego's two-way link; SUMO's view of the ego; the traffic vehicles;
+- ``ego``, ``observation``, ``other_vehicles``, ``gui``: the parts (mixins) `SumoBridge`
+  combines: the ego's two-way link; SUMO's view of the ego; the traffic vehicles; sumo-gui's
+  view (following a vehicle, drawn paths, screenshots);
 - ``base``: the state and the error translation those parts share;
 - ``records``: `SumoOptions` and the value types the bridge hands out;
 - ``conventions``: TraCI ids, SUMO's "no value" markers and the frame conversions;

@@ -60,6 +60,8 @@ class _BridgeBase:
         self._collisions_total = 0
         self._obs_cache: EgoObservation | None = None
         self._attached = False  # True: the caller owns and steps the simulation (attach)
+        self._drawn_paths: set[str] = set()  # polygon ids drawn in sumo-gui (gui.py)
+        self._window: subprocess.Popen[bytes] | None = None  # sumo-gui left open after close
 
     # ---- checks and error translation ------------------------------------------------
 

@@ -32,6 +32,7 @@ from predcomp.sim.sumo_bridge.conventions import (
     _finite,
 )
 from predcomp.sim.sumo_bridge.ego import _EgoControl
+from predcomp.sim.sumo_bridge.gui import _GuiView
 from predcomp.sim.sumo_bridge.launch import _free_port, sumo_binary
 from predcomp.sim.sumo_bridge.messages import LOG_FORWARD_STEPS
 from predcomp.sim.sumo_bridge.observation import _Observation
@@ -41,6 +42,14 @@ from predcomp.sim.sumo_bridge.records import CollisionRecord, StepReport, SumoOp
 logger = logging.getLogger(__name__)
 
 _BACKENDS = ("libsumo", "traci")
+# sumo-gui's view settings unless the caller gives its own: vehicles drawn as their shapes
+# (car, lorry, ...) at their true size, not as triangles
+GUI_SETTINGS = """<viewsettings>
+    <scheme name="predcomp">
+        <vehicles vehicleQuality="2" vehicle_minSize="1" vehicle_exaggeration="1"/>
+    </scheme>
+</viewsettings>
+"""
 
 # The one live libsumo bridge of this process (libsumo holds one simulation per process;
 # a second libsumo.start silently replaces the first). A weak reference, so a bridge that
@@ -48,12 +57,13 @@ _BACKENDS = ("libsumo", "traci")
 _libsumo_owner: weakref.ReferenceType[SumoBridge] | None = None
 
 
-class SumoBridge(_EgoControl, _Observation, _OtherVehicles):
+class SumoBridge(_EgoControl, _Observation, _OtherVehicles, _GuiView):
     """One running SUMO simulation with one externally driven ego vehicle.
 
     This class holds the life cycle and the stepping; the ego, observation and
     traffic-vehicle methods come from its parts in ``ego``, ``observation`` and
-    ``other_vehicles`` (same package), the shared state from ``base``.
+    ``other_vehicles``, sumo-gui's view from ``gui`` (same package), the shared state
+    from ``base``.
 
     Create with :meth:`start`; use as a context manager or call :meth:`close`
     (idempotent). With the ``libsumo`` backend only one bridge may be live per process.
@@ -155,8 +165,12 @@ class SumoBridge(_EgoControl, _Observation, _OtherVehicles):
         tmpdir = Path(tempfile.mkdtemp(prefix="predcomp_sumo_"))
         user_logs = any(a in ("--error-log", "-l", "--log", "--message-log") for a in options.extra_args)
         log_args = [] if user_logs else ["--error-log", str(tmpdir / "sumo_messages.log")]
+        view_args = []
+        if options.gui and "--gui-settings-file" not in options.extra_args:
+            (tmpdir / "gui-settings.xml").write_text(GUI_SETTINGS, encoding="utf-8")
+            view_args = ["--gui-settings-file", str(tmpdir / "gui-settings.xml")]
         binary = sumo_binary(gui=options.gui)
-        cmd = [str(binary), *inputs, *options.sumo_args(), *log_args]
+        cmd = [str(binary), *inputs, *options.sumo_args(), *log_args, *view_args]
         try:
             if backend == "libsumo":
                 bridge = cls._start_libsumo(cmd, options)
@@ -303,7 +317,9 @@ class SumoBridge(_EgoControl, _Observation, _OtherVehicles):
                     self._api.close(wait=False)
                 except self._errors as exc:
                     logger.warning("traci close reported: %s", _describe(exc))
-                if self._process is not None:
+                if self._process is not None and self._options.gui and not self._options.gui_quit_on_end:
+                    self._window, self._process = self._process, None  # left open for the user
+                elif self._process is not None:
                     try:
                         self._process.wait(timeout=10)
                     except subprocess.TimeoutExpired:
@@ -321,6 +337,12 @@ class SumoBridge(_EgoControl, _Observation, _OtherVehicles):
                 shutil.rmtree(self._tmpdir, ignore_errors=True)
                 self._tmpdir = None
             logger.info("SUMO closed (%s)", self._backend)
+
+    @property
+    def window(self) -> subprocess.Popen[bytes] | None:
+        """The sumo-gui process `close` left running for the user to watch to its end
+        (``SumoOptions.gui_quit_on_end=False``), else None. Wait for it, or kill it."""
+        return self._window
 
     def __enter__(self) -> SumoBridge:
         return self

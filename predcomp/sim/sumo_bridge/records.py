@@ -42,6 +42,9 @@ class SumoOptions:
         ``--time-to-teleport``, s; -1 = never teleport jammed vehicles.
     gui
         Run ``sumo-gui`` (only with the ``traci`` backend) to watch the run.
+    gui_quit_on_end
+        With ``gui``: sumo-gui quits when the simulation is closed (``--quit-on-end``);
+        False leaves its window open until the user closes it (`SumoBridge.wait_for_window`).
     extra_args
         Further SUMO options appended verbatim (e.g. ``("--delay", "50")``).
     context_range_m
@@ -54,6 +57,7 @@ class SumoOptions:
     collision_action: str = "warn"
     time_to_teleport_s: float = -1
     gui: bool = False
+    gui_quit_on_end: bool = True
     extra_args: tuple[str, ...] = ()
     context_range_m: float = 150.0
 
@@ -75,6 +79,8 @@ class SumoOptions:
             problems.append(f"collision_action: must be one of {_COLLISION_ACTIONS}, got {self.collision_action!r}")
         if not (isinstance(self.time_to_teleport_s, (int, float)) and math.isfinite(self.time_to_teleport_s)):
             problems.append(f"time_to_teleport_s: must be a finite number, got {self.time_to_teleport_s!r}")
+        if not isinstance(self.gui_quit_on_end, bool):
+            problems.append(f"gui_quit_on_end: must be True or False, got {self.gui_quit_on_end!r}")
         if not isinstance(self.extra_args, tuple) or not all(isinstance(a, str) for a in self.extra_args):
             problems.append(f"extra_args: must be a tuple of strings, got {self.extra_args!r}")
         if not (
@@ -105,7 +111,7 @@ class SumoOptions:
         if self.lateral_resolution_m is not None:
             args += ["--lateral-resolution", repr(float(self.lateral_resolution_m))]
         if self.gui:
-            args += ["--start", "true", "--quit-on-end", "true"]
+            args += ["--start", "true"] + (["--quit-on-end", "true"] if self.gui_quit_on_end else [])
         return args + list(self.extra_args)
 
 
