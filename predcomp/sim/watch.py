@@ -33,12 +33,13 @@ HORIZON_VIEW_SCALE = 2.5
 MIN_VIEW_SPAN_M = 30.0
 #: RGBA, line width (m) and drawing layer (higher on top) of each drawn path
 #: (`predcomp.control.controllers.PLAN_PATHS`): the reference as a wide translucent band,
-#: the predictions as thin lines over it
+#: the MPC's prediction as a line over it and the learned correction's path as a thinner
+#: line on top (inside the prediction's line where the two agree)
 PATH_STYLE = {
     "reference": ((40, 220, 40, 120), 0.9, 0),
-    "uncorrected": ((235, 235, 235, 255), 0.15, 1),
-    "prediction": ((0, 150, 255, 255), 0.25, 2),
-    "compensated": ((255, 140, 0, 255), 0.15, 3),
+    "prediction": ((0, 150, 255, 255), 0.3, 1),
+    "uncorrected": ((255, 255, 255, 255), 0.1, 2),
+    "compensated": ((255, 140, 0, 255), 0.1, 2),
 }
 
 

@@ -58,6 +58,9 @@ class _GuiView(_BridgeBase):
             if color is not None:
                 api.vehicle.setColor(vehicle_id, tuple(int(c) for c in color))
             api.gui.trackVehicle(VIEW, vehicle_id)
+            # centre the view on it now: tracking moves the view only when sumo-gui next draws
+            x, y = api.vehicle.getPosition(vehicle_id)
+            api.gui.setOffset(VIEW, float(x), float(y))
             # sumo-gui's zoom is relative to the net's extent: scale it by the visible extent
             (x0, y0), (x1, y1) = api.gui.getBoundary(VIEW)
             span = min(x1 - x0, y1 - y0)
