@@ -518,7 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gui-screenshot", metavar="DIR", default=None,
                    help="with --gui: save sumo-gui screenshots DIR/frame_<step>.png")
     p.add_argument("--gui-screenshot-period-s", type=float, default=1.0, metavar="S",
-                   help="with --gui-screenshot: simulated time between screenshots (default 1 s)")
+                   help="with --gui-screenshot: simulated time between screenshots, the first one this long "
+                        "after the start (default 1 s)")
     p.add_argument("--backend", choices=("libsumo", "traci"), default=None,
                    help="SUMO backend (default libsumo; traci with --gui)")
     p.add_argument("--strict", action="store_true",

@@ -151,8 +151,8 @@ def test_a_watched_run_follows_the_ego_draws_moving_paths_and_saves_screenshots(
             # the horizon: 25 steps of 50 ms at about 30 m/s
             length_m = np.linalg.norm(np.diff(watcher.shapes[-1][name], axis=0), axis=1).sum()
             assert 30.0 < length_m < 45.0
-        # a screenshot per simulated second, written by sumo-gui as PNG
-        assert len(watcher.screenshots) == 3
+        # a screenshot per simulated second from 1 s on, written by sumo-gui as PNG
+        assert len(watcher.screenshots) == 2
         for path in watcher.screenshots:
             assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         # paced: 3 s at 3x real time is not faster than 1 s of wall time

@@ -58,7 +58,7 @@ class WatchSettings:
     screenshot_dir
         Folder for screenshots (``frame_<step>.png``); None: none.
     screenshot_period_s
-        Simulated time between two screenshots, s.
+        Simulated time between two screenshots (the first one this long after the start), s.
     view_span_m
         Visible extent of the view's shorter side around the ego, m; None:
         `HORIZON_VIEW_SCALE` times the length of the MPC's horizon at the cruise speed, at
@@ -137,7 +137,8 @@ class Watcher:
         sim.gui_follow(ego_id, span, EGO_COLOR)
         if s.screenshot_dir is not None:
             Path(s.screenshot_dir).mkdir(parents=True, exist_ok=True)
-        self._sim0 = self._next_shot_s = sim.time_s()
+        self._sim0 = sim.time_s()
+        self._next_shot_s = self._sim0 + s.screenshot_period_s
         self._wall0 = time.perf_counter()
 
     def show(self, sim, controller, ego_xy_m: tuple[float, float]) -> None:
