@@ -199,6 +199,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     watch = _watch_settings(args)
     if watch is not None:
         _require_display()
+        if watch.screenshot_dir is not None:
+            watch.screenshot_dir.mkdir(parents=True, exist_ok=True)  # a path the OS refuses exits 2 (main)
     out = Path(args.out)
     single = len(scenarios) == 1 and len(controllers) == 1
     failures = sumo_errors = 0
@@ -263,7 +265,6 @@ def _watch_settings(args: argparse.Namespace):
         shots = Path(args.gui_screenshot)
         if shots.exists() and not shots.is_dir():
             raise UsageError(f"--gui-screenshot: {shots} exists and is not a folder")
-        shots.mkdir(parents=True, exist_ok=True)  # a path the OS refuses exits 2 (main)
     return WatchSettings(speed=speed, quit_at_end=args.gui_quit, screenshot_dir=shots,
                          screenshot_period_s=period)
 

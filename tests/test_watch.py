@@ -72,6 +72,15 @@ def test_run_refuses_bad_gui_options_with_exit_2(argv, message, tmp_path, capsys
     assert not (tmp_path / "o").exists()
 
 
+def test_gui_without_a_display_exits_2_before_making_anything(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["run", str(CURVE), "--out", str(tmp_path / "o"), "--gui", "--gui-speed", "2",
+                 "--gui-screenshot", str(tmp_path / "shots")]) == 2
+    assert "--gui: no display" in capsys.readouterr().err
+    assert not (tmp_path / "shots").exists() and not (tmp_path / "o").exists()
+
+
 def test_gui_screenshot_onto_a_file_exits_2(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("DISPLAY", ":12345")
     (tmp_path / "f").write_text("")

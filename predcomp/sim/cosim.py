@@ -154,7 +154,11 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
                 break
         loop_s = time.perf_counter() - loop0
     except SumoError as exc:
-        outcome = Outcome("sumo_error", str(exc))
+        if sim is not None and sim.gui_closed():  # the user closed the window: not SUMO's failure
+            outcome = Outcome("gui_closed", f"sumo-gui's window was closed at t = {sim.time_s():.2f} s; "
+                                            "the run stopped there")
+        else:
+            outcome = Outcome("sumo_error", str(exc))
     except _NoEgo as exc:
         outcome = Outcome("no_ego", str(exc))
     finally:

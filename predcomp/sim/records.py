@@ -51,7 +51,7 @@ class Outcome:
 COMPLETED = "completed"
 #: Every way a run can end (the batch and the report count these).
 OUTCOMES = (COMPLETED, "route_end", "collision", "off_road", "lost_path", "stalled", "plant_diverged",
-            "qp_failed", "sumo_error", "no_ego")
+            "qp_failed", "sumo_error", "no_ego", "gui_closed")
 
 
 def ego_trace_sha256(trace: pd.DataFrame) -> str:

@@ -317,7 +317,8 @@ class SumoBridge(_EgoControl, _Observation, _OtherVehicles, _GuiView):
                     self._api.close(wait=False)
                 except self._errors as exc:
                     logger.warning("traci close reported: %s", _describe(exc))
-                if self._process is not None and self._options.gui and not self._options.gui_quit_on_end:
+                if (self._process is not None and self._options.gui and not self._options.gui_quit_on_end
+                        and self._process.poll() is None):
                     self._window, self._process = self._process, None  # left open for the user
                 elif self._process is not None:
                     try:

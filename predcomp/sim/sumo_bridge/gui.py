@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -67,6 +68,18 @@ class _GuiView(_BridgeBase):
             zoom = float(api.gui.getZoom(VIEW))
             if span > 0 and zoom > 0:
                 api.gui.setZoom(VIEW, zoom * span / float(view_span_m))
+
+    def gui_closed(self) -> bool:
+        """True when sumo-gui's process has ended (its window was closed) while the bridge
+        still drove it, as seen within half a second; then every further call fails. For
+        the failure path: it may wait that long."""
+        if not self._options.gui or self._process is None:
+            return False
+        try:
+            self._process.wait(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            return False
+        return True
 
     def gui_tracked_vehicle(self) -> str:
         """Id of the vehicle the view follows ("" when none)."""
