@@ -1,7 +1,9 @@
 """Batch runs: expansion and ids, identical metrics.csv for every executor, resume after a
 SIGKILL, failed runs as rows (a raising run, a worker process that dies), contexts in SUMO.
 
-Short scenarios (3 s) on the shipped straight motorway net keep the file fast.
+Short scenarios (3 s) on the shipped straight motorway net keep the file fast. Identical
+means two batches run here, on the same machine: never a stored file, whose last bits
+would hold only on the CPU that wrote it.
 """
 
 import json

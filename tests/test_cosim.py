@@ -61,6 +61,7 @@ def test_scripted_lane_change_ends_in_target_lane(tmp_path):
 
 
 def test_same_seed_gives_identical_trace(tmp_path):
+    """Two runs here, on the same machine: bit-identical (another CPU's kernels may differ)."""
     sc = load_scenario(scenario_file(tmp_path, "motorway_lane_change",
                                      {"duration_s = 15.0": "duration_s = 8.0"}))
     a = run_scenario(sc, "mpc", seed=7).trace.drop(columns=list(TIMING_COLUMNS))

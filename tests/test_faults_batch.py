@@ -4,7 +4,8 @@ A worker killed in the middle of a run, the whole batch killed in the middle of 
 metrics.csv or a run's files, the disk full on the metrics write: never a truncated or
 duplicated row, and a rerun completes the batch to the same bytes as an uninterrupted
 one. The same batch twice gives byte-identical metrics.csv; TraCI and libsumo give the
-same trace for the same seed, in traffic.
+same trace for the same seed, in traffic. Each comparison is between two runs on the same
+machine, never against a stored result.
 """
 
 from __future__ import annotations

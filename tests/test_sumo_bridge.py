@@ -461,6 +461,7 @@ def _record_run(net_dir: Path, backend: str) -> list[tuple[object, ...]]:
 
 @pytest.mark.sumo
 def test_libsumo_and_traci_give_identical_runs(net_dir: Path) -> None:
+    """Both backends on the same machine, in one test: the same records, bit for bit."""
     a = _record_run(net_dir, "libsumo")
     b = _record_run(net_dir, "traci")
     assert len(a) == len(b) == 80
