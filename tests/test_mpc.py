@@ -568,7 +568,7 @@ def test_zoh_envelope_leaves_the_rear_slip_of_the_first_step_alone():
         st_ = to_state(x)
         res[disc] = mpc.step(st_, ref_for(straight_path(), st_, mpc.config))
         assert res[disc].ok
-        gc_rear0 = mpc._Gc[0, 1] * lr  # d alpha_r(t+T) / d du_0, rad/rad
+        gc_rear0 = mpc._Tc[0, 0, 1] * lr  # d alpha_r(t+T) / d du_0, rad/rad
         fc_rear0 = mpc._fc[0, 1]
         assert fc_rear0 > 1.0  # the first step's rear slip is past the limit either way
         rear0_rows = [mpc._env_row[t] for t in range(mpc._env_row.size)

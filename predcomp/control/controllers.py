@@ -33,6 +33,7 @@ from predcomp.vehicle.state import VehicleState
 if TYPE_CHECKING:
     from predcomp.control.compensator import CompensatorSpec, SlipGate
     from predcomp.learning.estimators import EstimatorModel
+    from predcomp.vehicle.vehicles import VehicleParams
 
 # Learned-compensation stacks (issue 6): name -> (estimator kind, mode).
 COMPENSATED = {
@@ -52,7 +53,10 @@ COMPENSATED = {
 MODEL_FILE_KIND = {"elm-residual": ("elm", "steer_actual_rad")}
 #: What the logged / learned one-step error is measured against (see `model_one_step`).
 ERROR_REFERENCES = ("model", "qp")
-CONTROLLERS = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", *COMPENSATED)
+#: MPCs predicting with one model per horizon step (`predcomp.control.ltv_mpc`): ``mpc-true`` with the
+#: plant's own single-track lateral dynamics (the ceiling of a learned dynamics model).
+LTV_STACKS = ("mpc-true",)
+CONTROLLERS = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", *COMPENSATED, *LTV_STACKS)
 
 
 @dataclass(frozen=True)
@@ -229,6 +233,31 @@ class MpcStack:
         )
 
 
+class LtvStack:
+    """An `predcomp.control.ltv_mpc.LtvMpc` alone; its reported prediction is its lateral model's
+    one-step solution (``error_reference="model"``) or the QP's own step (``"qp"``)."""
+
+    def __init__(self, name: str, mpc, error_reference: str = "model"):
+        if error_reference not in ERROR_REFERENCES:
+            raise UsageError(f"error_reference must be one of {', '.join(ERROR_REFERENCES)}, "
+                             f"got {error_reference!r}")
+        self.name = name
+        self.mpc = mpc
+        self.error_reference = error_reference
+
+    def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
+        t0 = time.perf_counter()
+        r = self.mpc.step(state, ref)
+        predicted = r.predicted_next
+        if self.error_reference == "model" and math.isfinite(predicted.x_m):
+            predicted = self.mpc.one_step(state, ref, r.steer_rad)
+        return ControlOutput(
+            steer_cmd_rad=r.steer_rad, steer_mpc_rad=r.steer_rad, steer_comp_rad=0.0,
+            predicted_next=predicted, qp_status=r.qp_status, fallback=r.used_fallback, degraded=r.degraded,
+            failed=r.status == "failed", reason=r.reason, controller_s=time.perf_counter() - t0,
+        )
+
+
 class GeometricStack:
     """A geometric baseline (pure pursuit or Stanley); no model, so no prediction."""
 
@@ -371,7 +400,8 @@ class CompensatedStack:
 
 def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatch,
                     config: MpcConfig, *, estimators: Mapping[str, EstimatorModel] | None = None,
-                    compensator: CompensatorSpec | None = None, error_reference: str = "model") -> Controller:
+                    compensator: CompensatorSpec | None = None, error_reference: str = "model",
+                    vehicle: VehicleParams | None = None, mu: float = 1.0) -> Controller:
     """Build the controller stack called ``name``.
 
     Parameters
@@ -396,6 +426,9 @@ def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatc
         What the MPC stacks' reported prediction (and so the logged and learned
         error) is: ``"model"`` (exact one-step solution of the MPC's model) or
         ``"qp"`` (the QP's own discretised step, paper-literal); `model_one_step`.
+    vehicle, mu
+        The plant's parameters and road friction, for ``mpc-true`` (its model is the plant's
+        single-track with the Magic Formula tyres).
 
     Raises
     ------
@@ -427,6 +460,12 @@ def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatc
             mode = "injection"
         return CompensatedStack(name, apply_mismatch(true_model, mismatch), config, estimator, mode, spec,
                                 error_reference=error_reference)
+    if name == "mpc-true":
+        from predcomp.control.ltv_mpc import LtvMpc, TrueLateral
+
+        if vehicle is None:
+            raise UsageError("controller 'mpc-true' needs the plant's vehicle parameters")
+        return LtvStack(name, LtvMpc(true_model, config, TrueLateral(vehicle, mu)), error_reference)
     if name == "mpc":
         return MpcStack(name, apply_mismatch(true_model, mismatch), config, error_reference)
     if name == "mpc-ideal":

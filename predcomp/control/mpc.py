@@ -458,15 +458,15 @@ class PathTrackingMpc:
         row_i[env_row], row_o[env_row] = env_ri, env_ro
         is_env = (row_i[a_rows] >= 0) & (a_cols < nc)
         self._env_pos = np.flatnonzero(is_env)
-        self._env_k = (row_i[a_rows] - a_cols)[is_env]
+        self._env_ai, self._env_aj = row_i[a_rows][is_env], a_cols[is_env]
         self._env_eo = row_o[a_rows][is_env]
-        if np.any(self._env_k < 0):
+        if np.any(self._env_aj > self._env_ai):
             raise RuntimeError("internal: envelope entry above the diagonal of Theta_c")
         self._env_row, self._env_ri = np.array(env_row, dtype=np.int64), np.array(env_ri, dtype=np.int64)
         self._env_ro, self._env_up = np.array(env_ro, dtype=np.int64), np.array(env_up, dtype=np.int64)
         self._Ax_buf = A[a_rows, a_cols].astype(float)  # constant entries; envelope ones set per step
         self._Cc = np.zeros((nco, nxi))
-        self._Gc = np.zeros((np_, nco))
+        self._Tc = np.zeros((np_, nc, nco))  # envelope outputs' response to each Δu (Theta_c)
         self._fc = np.zeros((np_, nco))
         self._enabled = np.zeros((nco, np_), dtype=np.int64)
         self._step_mask = np.zeros((nco, np_), dtype=np.int64)  # checked (output, step) pairs
@@ -650,37 +650,16 @@ class PathTrackingMpc:
         build_s = 0.0
         zw = bw = None
         if not problem:
-            h0 = float(ref.heading_rad[0])
             e_psi0 = (ref.heading_error_rad + math.pi) % (2.0 * math.pi) - math.pi
-            vx = state.vx_mps
-            Ad, Bd, Ed = self.discrete_model(state, path_heading_error_rad=e_psi0,
-                                             lateral_error_m=ref.lateral_error_m,
-                                             curvature0_1pm=float(ref.curvature_1pm[0]), method=cfg.discretisation)
-            if self._euler:
-                kappa = ref.curvature_1pm  # Euler: w_k = w(t_k), the step's start (left rectangle)
-            else:
-                # ZOH holds w over the step, so w_k must be the step's mean, not its start: the
-                # curvature between stations k and k+1 (trapezoid). With kappa_k the predicted path
-                # heading lagged half a step, and e_y over the horizon was off by 0.15 m on the
-                # half DLC at 75 km/h (0.004 m with the mean), against the exact linear model.
-                kappa = self._kappa_buf
-                np.add(ref.curvature_1pm[:-1], ref.curvature_1pm[1:], out=kappa)
-                kappa *= 0.5
-            z0 = np.array([0.0, 0.0, 0.0, ref.lateral_error_m, e_psi0, state.vy_mps,
-                           state.yaw_rate_radps, state.steer_rad])
-            dz = self._disturbance_vector(disturbance, h0)
             y_ref = self._y_ref  # path frame: the reference is the path itself (zeros)
             if cfg.frame == "global":
                 y_ref[:, 0] = ref.y_m[1:] - state.y_m
                 y_ref[:, 1] = _wrap(ref.heading_rad[1:] - state.yaw_rad)
             q, Px, Ax, zw, bw = self._q_buf, self._Px_buf, self._Ax_buf, self._zw_buf, self._bw_buf
             l, u = self._l, self._u
-            Cc, Gc, fc = self._Cc, self._Gc, self._fc
-            env_c = self._env_c
-            env_c[2] = max(abs(vx), self.slip_speed_floor_mps)
-            _assemble(Ad, Bd, Ed, z0, dz, kappa, self._qp_idx, self._world_idx, u_prev, y_ref,
-                      self._qw, cfg.r_steer_rate, nc, self._P_rows, self._P_cols, self._slack_w, Cc, env_c,
-                      self._env_pos, self._env_k, self._env_eo, q, Px, Ax, Gc, fc, zw, bw)
+            Cc, Tc, fc = self._Cc, self._Tc, self._fc
+            self._env_c[2] = max(abs(state.vx_mps), self.slip_speed_floor_mps)
+            self._build(state, ref, e_psi0, disturbance, u_prev)
             u[nc:2 * nc] = umax - u_prev
             l[2 * nc:3 * nc] = -umax - u_prev
             x0 = y0 = None
@@ -691,7 +670,7 @@ class PathTrackingMpc:
             if Cc.shape[0]:
                 du_plan = x0[:nc] if x0 is not None else self._zero_du
                 self._enabled[:] = 0
-                _envelope_bounds(Gc, fc, self._zero_du, du_plan, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
+                _envelope_bounds(Tc, fc, self._zero_du, du_plan, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
                                  self._env_row, self._env_ri, self._env_ro, self._env_up, l, u)
             build_s = time.perf_counter() - t0
             small = bool(Cc.shape[0]) and not self._enabled.any()
@@ -700,11 +679,11 @@ class PathTrackingMpc:
             else:
                 qp_res = self._qp.solve(q=q, l=l, u=u, Px=Px, Ax=Ax if Cc.shape[0] else None, x0=x0, y0=y0)
             if Cc.shape[0] and qp_res.ok and _envelope_misses(
-                    Gc, fc, qp_res.x[:nc], qp_res.x[nc + 1:], _ENVELOPE_MISS_TOL, self._step_mask, self._enabled):
+                    Tc, fc, qp_res.x[:nc], qp_res.x[nc + 1:], _ENVELOPE_MISS_TOL, self._step_mask, self._enabled):
                 # a loose row turned out to matter: enforce every checked row (the full problem)
                 # and solve again from here
                 self._enabled[:] = self._step_mask
-                _envelope_bounds(Gc, fc, self._zero_du, self._zero_du, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
+                _envelope_bounds(Tc, fc, self._zero_du, self._zero_du, _ENVELOPE_MARGIN, self._step_mask, self._enabled,
                                  self._env_row, self._env_ri, self._env_ro, self._env_up, l, u)
                 first = qp_res
                 if small:  # the full QP has not seen this step's cost and model yet
@@ -774,6 +753,40 @@ class PathTrackingMpc:
             qp_status=qp_res.status if qp_res is not None else "not_run", du_sequence_rad=du_seq,
             envelope_dropped=envelope_dropped, degraded=used_fallback or envelope_dropped,
         )
+
+    def _build(self, state: VehicleState, ref: HorizonReference, e_psi0: float,
+               disturbance: PredictionDisturbance | None, u_prev: float) -> None:
+        """This step's QP data (q, P, the envelope's A entries, Theta_c, its free response) and
+        the world-frame one-step prediction (zw, bw), in the buffers; the model linearised at
+        the current state, the same for every predicted step (`_assemble`)."""
+        cfg = self.config
+        Ad, Bd, Ed = self.discrete_model(state, path_heading_error_rad=e_psi0, lateral_error_m=ref.lateral_error_m,
+                                         curvature0_1pm=float(ref.curvature_1pm[0]), method=cfg.discretisation)
+        kappa = self._step_curvature(ref)
+        z0 = self._z0(state, ref, e_psi0)
+        dz = self._disturbance_vector(disturbance, float(ref.heading_rad[0]))
+        _assemble(Ad, Bd, Ed, z0, dz, kappa, self._qp_idx, self._world_idx, u_prev, self._y_ref,
+                  self._qw, cfg.r_steer_rate, cfg.control_horizon_steps, self._P_rows, self._P_cols, self._slack_w,
+                  self._Cc, self._env_c, self._env_pos, self._env_ai, self._env_aj, self._env_eo, self._q_buf,
+                  self._Px_buf, self._Ax_buf, self._Tc, self._fc, self._zw_buf, self._bw_buf)
+
+    @staticmethod
+    def _z0(state: VehicleState, ref: HorizonReference, e_psi0: float) -> np.ndarray:
+        """The full model state z at the current step (world deviations zero)."""
+        return np.array([0.0, 0.0, 0.0, ref.lateral_error_m, e_psi0, state.vy_mps, state.yaw_rate_radps,
+                         state.steer_rad])
+
+    def _step_curvature(self, ref: HorizonReference) -> np.ndarray:
+        """Path curvature of each predicted step, 1/m: Euler's w_k = w(t_k) (left rectangle); ZOH
+        holds w over the step, so w_k is the mean of stations k and k+1 (trapezoid). With kappa_k
+        under ZOH the predicted path heading lagged half a step, and e_y over the horizon was off
+        by 0.15 m on the half DLC at 75 km/h (0.004 m with the mean), against the exact linear model."""
+        if self._euler:
+            return ref.curvature_1pm
+        kappa = self._kappa_buf
+        np.add(ref.curvature_1pm[:-1], ref.curvature_1pm[1:], out=kappa)
+        kappa *= 0.5
+        return kappa
 
     def _solve_without_envelope(self, q, l, u, Px, x0, y0) -> QpResult:
         """This step's QP without the envelope rows (all data passed: never a stale solve);

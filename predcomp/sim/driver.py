@@ -466,7 +466,7 @@ def make_driver(scenario: Scenario, controller_name: str, *, route: tuple[str, .
         estimators = {model.kind: model}
     controller = make_controller(controller_name, bicycle_params(vehicle), scenario.mismatch,
                                  scenario.mpc, estimators=estimators,
-                                 compensator=scenario.compensator)
+                                 compensator=scenario.compensator, vehicle=vehicle, mu=scenario.mu)
     driver = EgoDriver(course, vehicle, controller, scenario.mu, scenario.control_period_s,
                        scenario.ego.speed_mps, start_base_s, scenario.mpc.horizon_steps,
                        overtake=OvertakePolicy() if scenario.ego.overtake else None,

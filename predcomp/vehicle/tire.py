@@ -353,3 +353,23 @@ def tyre_forces(tyre: TyreParams, kappa, alpha_rad, fz_n, mu: float = 1.0) -> tu
 def _forces_loop(k, a, f, mu, tp, fx, fy):  # pragma: no cover - thin numba loop
     for i in range(k.shape[0]):
         fx[i], fy[i] = combined_forces(k[i], a[i], f[i], mu, tp)
+
+
+@njit(cache=True)
+def lateral_force_slope(alpha: float, fz: float, mu: float, tp: np.ndarray) -> tuple[float, float]:
+    """Pure-slip lateral force of one tyre and its slope dFy/dalpha, (N, N/rad).
+
+    `combined_forces` at zero slip ratio, ``Fy = D sin(C atan(B a - E (B a - atan(B a))))``
+    (Pacejka 2012 eq. 4.49), with its analytic derivative in alpha.
+    """
+    if fz <= 1e-6 or mu <= 0.0:
+        return 0.0, 0.0
+    fz0 = tp[TP_FZ0]
+    dy = mu * _friction(fz, fz0, tp[TP_PDY1], tp[TP_PDY2]) * fz
+    cy, ey = tp[TP_CY], tp[TP_EY]
+    by = _cornering_stiffness(fz, fz0, tp[TP_PKY1], tp[TP_PKY2]) / (cy * dy)
+    u = by * alpha
+    phi = u - ey * (u - math.atan(u))
+    dphi = 1.0 - ey * (1.0 - 1.0 / (1.0 + u * u))
+    ang = cy * math.atan(phi)
+    return dy * math.sin(ang), dy * math.cos(ang) * cy / (1.0 + phi * phi) * dphi * by
