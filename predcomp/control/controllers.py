@@ -13,6 +13,7 @@ measurements behind the choice).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -55,8 +56,13 @@ MODEL_FILE_KIND = {"elm-residual": ("elm", "steer_actual_rad")}
 ERROR_REFERENCES = ("model", "qp")
 #: MPCs predicting with one model per horizon step (`predcomp.control.ltv_mpc`): ``mpc-true`` with the
 #: plant's own single-track lateral dynamics (the ceiling of a learned dynamics model).
-LTV_STACKS = ("mpc-true",)
-CONTROLLERS = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", *COMPENSATED, *LTV_STACKS)
+#: ``mpc+elm-dynamics`` with the mismatched MPC's Euler step plus a learned lateral residual
+#: (`predcomp.control.learned_dynamics`; its model is of kind ``"elm-dynamics"``).
+LTV_STACKS = ("mpc-true", "mpc+elm-dynamics")
+DYNAMICS_KIND = "elm-dynamics"
+#: Data collection: a stack with a PRBS steering dither on its command (`DitherStack`).
+DITHERED = ("mpc+prbs", "mpc+elm-dynamics+prbs")
+CONTROLLERS = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", *COMPENSATED, *LTV_STACKS, *DITHERED)
 
 
 @dataclass(frozen=True)
@@ -247,7 +253,15 @@ class LtvStack:
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
         t0 = time.perf_counter()
+        lateral = self.mpc.lateral
+        learned = hasattr(lateral, "observe")
+        if learned:  # the online trust sees the one-step errors realised since the last step
+            vxt = max(abs(state.vx_mps), self.mpc.slip_speed_floor_mps)
+            lateral.observe(np.array(self.mpc._pvals), self.mpc._lag, vxt, self.mpc.config.dt_s, state.vx_mps,
+                            state.vy_mps, state.yaw_rate_radps, state.steer_rad)
         r = self.mpc.step(state, ref)
+        if learned and r.ok:
+            lateral.remember(state.vx_mps, state.vy_mps, state.yaw_rate_radps, state.steer_rad, r.steer_rad, vxt)
         predicted = r.predicted_next
         if self.error_reference == "model" and math.isfinite(predicted.x_m):
             predicted = self.mpc.one_step(state, ref, r.steer_rad)
@@ -256,6 +270,45 @@ class LtvStack:
             predicted_next=predicted, qp_status=r.qp_status, fallback=r.used_fallback, degraded=r.degraded,
             failed=r.status == "failed", reason=r.reason, controller_s=time.perf_counter() - t0,
         )
+
+
+class DitherStack:
+    """A stack with a pseudo-random binary steering dither on its command, for data collection.
+
+    ``±amplitude_rad`` added to the command, its sign drawn anew after a hold drawn uniformly
+    in ``hold_s`` (DESIGN.md §10: without it the steering is nearly a function of the state
+    along the MPC's own trajectories, and a residual's input dependence is not identifiable).
+    The inner stack keeps its own output as its input memory.
+    """
+
+    def __init__(self, name: str, inner, dt_s: float, amplitude_rad: float = math.radians(0.75),
+                 hold_s: tuple[float, float] = (0.2, 0.5), seed: int = 0):
+        if not (amplitude_rad >= 0.0 and 0.0 < hold_s[0] <= hold_s[1]):
+            raise UsageError(f"dither: amplitude must be >= 0 and 0 < hold_min <= hold_max, got {amplitude_rad}, "
+                             f"{hold_s}")
+        self.name = name
+        self.inner = inner
+        self.mpc = inner.mpc
+        self.wants_context = getattr(inner, "wants_context", False)
+        self._dt = dt_s
+        self._amp = amplitude_rad
+        self._hold = hold_s
+        self._rng = np.random.default_rng(seed)
+        self._sign = 1.0
+        self._left_s = 0.0
+
+    def observe(self, context) -> None:
+        self.inner.observe(context)
+
+    def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
+        if self._left_s <= 0.0:
+            self._sign = 1.0 if self._rng.random() < 0.5 else -1.0
+            self._left_s = float(self._rng.uniform(*self._hold))
+        self._left_s -= self._dt
+        out = self.inner.step(state, ref)
+        dither = self._sign * self._amp
+        return dataclasses.replace(out, steer_cmd_rad=out.steer_cmd_rad + dither,
+                                   steer_comp_rad=out.steer_comp_rad + dither)
 
 
 class GeometricStack:
@@ -460,6 +513,20 @@ def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatc
             mode = "injection"
         return CompensatedStack(name, apply_mismatch(true_model, mismatch), config, estimator, mode, spec,
                                 error_reference=error_reference)
+    if name in DITHERED:
+        inner = make_controller(name.removesuffix("+prbs"), true_model, mismatch, config, estimators=estimators,
+                                compensator=compensator, error_reference=error_reference, vehicle=vehicle, mu=mu)
+        return DitherStack(name, inner, config.dt_s)
+    if name == "mpc+elm-dynamics":
+        from predcomp.control.learned_dynamics import LearnedLateral
+        from predcomp.control.ltv_mpc import LtvMpc
+
+        model = (estimators or {}).get(DYNAMICS_KIND)
+        if model is None:
+            raise UsageError(f"controller '{name}' needs a fitted {DYNAMICS_KIND} model "
+                             "(`predcomp.experiments.dynamics.train` fits one)")
+        return LtvStack(name, LtvMpc(apply_mismatch(true_model, mismatch), config,
+                                     LearnedLateral(model, config.dt_s)), error_reference)
     if name == "mpc-true":
         from predcomp.control.ltv_mpc import LtvMpc, TrueLateral
 

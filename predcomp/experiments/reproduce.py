@@ -54,7 +54,7 @@ TEST_SCENARIOS = {"": REPO / "scenarios" / "paper_dlc_75kmh.toml",
                   "half_": REPO / "scenarios" / "paper_dlc_half_75kmh.toml"}
 GENERALISATION_SCENARIO = REPO / "scenarios" / "motorway_curve.toml"
 SWEEP_SCENARIO = "train_dlc_075_70kmh"
-CLOSED_LOOP = ("mpc", "mpc-ideal", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model",
+CLOSED_LOOP = ("mpc", "mpc-ideal", "mpc-true", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model",
                "mpc+linear-model", "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model")
 #: Compensator settings of the reproduction, chosen with the true error (oracle) on the
 #: training scenarios and validation DLCs at other speeds / amplitudes, never on the test
@@ -166,7 +166,10 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
         return dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, **compensation))
 
     def for_controller(sc: Scenario, ctrl: str) -> Scenario:
-        return tuning.with_mpc(sc, chosen["mpc-ideal"]) if ctrl == "mpc-ideal" else sc
+        # every MPC at the tuned `mpc`'s weights and horizon, the ceilings (`mpc-ideal`,
+        # `mpc-true`) included: a ceiling tuned on its own bounds nothing (its own tuning
+        # stays in the tuning table)
+        return sc
 
     raw_training = load_scenarios(list(s.training))
     raw_tests = {prefix: load_scenario(path) for prefix, path in s.tests}
@@ -388,7 +391,8 @@ def _settings_line(settings: dict[str, dict]) -> str:
     def text(family: str) -> str:
         return ", ".join(f"{k} = {v:g}" for k, v in settings.get(family, {}).items())
     return (f"MPC settings (tuned on the training runs): `mpc` and every compensated stack {text('mpc')}; "
-            f"`mpc-ideal` {text('mpc-ideal')}.")
+            f"`mpc-ideal` {text('mpc')}. `mpc-true` the same: the ceilings share the weights and horizon "
+            f"(the tuning's own choice for `mpc-ideal`: {text('mpc-ideal') or 'its defaults'}).")
 
 
 def _compensation_line(compensation: dict | None) -> str:

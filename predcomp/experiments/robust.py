@@ -36,12 +36,12 @@ REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "scenarios"
 #: Controllers run on every condition (the estimator-free ones are the references:
 #: the MPC alone, the MPC with the plant's own parameters, the true error).
-CONTROLLERS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model", "mpc+linear-model",
+CONTROLLERS = ("mpc", "mpc-ideal", "mpc-true", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model", "mpc+linear-model",
                "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model")
 #: Lane keeping is the no-harm check: the MPC alone and every estimator-driven stack.
 LANE_KEEPING_CONTROLLERS = ("mpc", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model", "mpc+linear-model",
                             "mpc+elm-residual")
-ESTIMATOR_FREE = ("mpc", "mpc-ideal", "mpc+oracle", "mpc+oracle-model")
+ESTIMATOR_FREE = ("mpc", "mpc-ideal", "mpc-true", "mpc+oracle", "mpc+oracle-model")
 SPEED_SPREAD = 0.005  # +-0.5 % of the condition's speed
 START_SPREAD_M = 2.0  # +-2 m of start position along the route
 DEFAULT_RUNS = 10

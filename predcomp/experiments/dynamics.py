@@ -1,0 +1,100 @@
+"""The learned-dynamics stack's model: excited data on the training runs, DAgger, and its gain.
+
+``mpc+elm-dynamics`` (`predcomp.control.learned_dynamics`) predicts with the MPC's Euler step
+plus a learned residual of the lateral rows. This module owns how that residual is trained,
+on training scenarios only:
+
+- data: every training scenario run with a PRBS steering dither on the MPC's command
+  (``mpc+prbs``: ±0.75°, held 0.2-0.5 s), so the residual's dependence on the steering is
+  identifiable; targets ``x_next - F_d(x, u)`` against each scenario's own mismatched model
+  (`predcomp.control.learned_dynamics.residual_targets`);
+- DAgger (`DAGGER_ITERATIONS`): the dithered stack itself on the same scenarios, its rows
+  added (``<run>@dagger<i>``, grouped with ``<run>`` in the folds), refit;
+- the gain (`select_gain`): `GAINS`, zero among them, each run on every training scenario
+  without dither, paired with ``mpc``; the smallest geometric mean of the RMS ratio among
+  the gains with no training run worse than ``mpc`` (zero when none qualifies).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pandas as pd
+
+from predcomp.control.controllers import DYNAMICS_KIND
+from predcomp.control.learned_dynamics import residual_targets
+from predcomp.learning.dynamics import INPUTS, TARGETS, DynamicsResidual, fit_dynamics_residual
+from predcomp.scenario import Scenario
+from predcomp.vehicle.bicycle import apply_mismatch
+from predcomp.vehicle.vehicles import bicycle_params
+
+logger = logging.getLogger(__name__)
+
+STACK = "mpc+elm-dynamics"
+DAGGER_ITERATIONS = 1
+GAINS = (0.0, 0.5, 1.0)
+
+
+def targets_of(scenarios: list[Scenario], controller: str, estimators: dict | None = None,
+               suffix: str = "") -> pd.DataFrame:
+    """Run each scenario with ``controller`` and return its residual training rows."""
+    from predcomp.experiments.runs import collect
+
+    parts = []
+    for sc in scenarios:
+        table, _ = collect([sc], controller=controller, estimators=estimators)
+        params = apply_mismatch(bicycle_params(sc.ego.vehicle_params), sc.mismatch)
+        rows = residual_targets(table, params, sc.mpc)
+        parts.append(rows.assign(run=rows["run"] + suffix))
+    return pd.concat(parts, ignore_index=True)
+
+
+def fit(rows: pd.DataFrame, seed: int = 0) -> DynamicsResidual:
+    """The residual ELM on training rows (`targets_of`)."""
+    return fit_dynamics_residual(rows[list(INPUTS)].to_numpy(float), rows[list(TARGETS)].to_numpy(float),
+                                 rows["run"].to_numpy(), seed=seed)
+
+
+def train(training: list[Scenario], seed: int = 0, iterations: int = DAGGER_ITERATIONS,
+          progress: Callable[[str], None] | None = None) -> tuple[DynamicsResidual, pd.DataFrame]:
+    """Dithered data, then ``iterations`` DAgger rounds; the model (gain 1) and its rows."""
+    say = progress or (lambda line: None)
+    say(f"dynamics: mpc+prbs on {len(training)} training scenarios")
+    rows = targets_of(training, "mpc+prbs")
+    model = fit(rows, seed)
+    for i in range(1, iterations + 1):
+        say(f"dynamics: DAgger {i}, {STACK}+prbs on {len(training)} training scenarios")
+        more = targets_of(training, f"{STACK}+prbs", {DYNAMICS_KIND: model}, suffix=f"@dagger{i}")
+        rows = pd.concat([rows, more], ignore_index=True)
+        model = fit(rows, seed)
+    return model, rows
+
+
+def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[float, ...] = GAINS,
+                progress: Callable[[str], None] | None = None) -> tuple[DynamicsResidual, pd.DataFrame]:
+    """The model with the selected gain, and the table of every gain's training RMS ratios."""
+    from predcomp.experiments.runs import run_metrics
+
+    say = progress or (lambda line: None)
+    if 0.0 not in gains:
+        raise ValueError("the gain candidates must include 0")
+    base = {sc.name: run_metrics(sc, "mpc", {})["rms_lat_err_m"] for sc in training}
+    rows = []
+    for g in gains:
+        est = {DYNAMICS_KIND: dataclasses.replace(model, gain=float(g))}
+        for sc in training:
+            rms = run_metrics(sc, STACK, est)["rms_lat_err_m"]
+            rows.append({"gain": g, "run": sc.name, "rms_lat_err_m": rms, "mpc_rms_lat_err_m": base[sc.name],
+                         "ratio": rms / base[sc.name] if base[sc.name] > 0 else math.nan})
+    table = pd.DataFrame(rows)
+    summary = table.groupby("gain")["ratio"].agg(geo_mean=lambda r: float(np.exp(np.mean(np.log(r)))),
+                                                 worst="max")
+    ok = summary[summary["worst"] <= 1.0]
+    chosen = float(ok["geo_mean"].idxmin()) if not ok.empty else 0.0
+    say(f"dynamics: gain {chosen:g} (geometric mean of the RMS ratio to mpc per gain: "
+        + ", ".join(f"{g:g}: {v:.3f} (worst {w:.3f})" for g, v, w in summary.itertuples()) + ")")
+    return dataclasses.replace(model, gain=chosen), table

@@ -1,0 +1,182 @@
+"""A learned residual of the MPC's lateral dynamics: an ELM of what the MPC can evaluate at any predicted state.
+
+The residual ``r(x, u) = x_next - F_d(x, u)`` of the lateral-velocity and yaw-rate rows of the
+MPC's own discrete step F_d (DESIGN.md §10: learnt against the QP's discretisation, so
+``F_d + r`` is what the QP predicts), as a function of `INPUTS` only (speed, lateral
+velocity, yaw rate, road-wheel angle): nothing positional, nothing of the controller's own
+tracking, so the MPC can evaluate and linearise it at every predicted state. This module
+owns the model (`DynamicsResidual`: prediction, analytic Jacobian
+``∂y/∂z = βᵀ diag(σ'(Wz + b)) W`` through both standardisations, and the ridge posterior
+variance ``σ_n² (1 + hᵀ (HᵀH + I/C)⁻¹ h)``) and its fit (`fit_dynamics_residual`: hidden
+size and C chosen on folds grouped by source run, DAgger copies of a run in its fold).
+The targets are computed by the controller layer (`predcomp.control.learned_dynamics`),
+which knows F_d.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from predcomp.errors import UsageError
+from predcomp.learning.elm import Standardiser, hidden_output, ridge_path
+
+logger = logging.getLogger(__name__)
+
+#: What the residual sees: all of it is a state (or input) of the MPC's prediction.
+INPUTS = ("vx_mps", "vy_mps", "yaw_rate_radps", "steer_actual_rad")
+#: The residual's rows: lateral velocity (m/s per step) and yaw rate (rad/s per step).
+TARGETS = ("res_vy_mps", "res_yaw_rate_radps")
+HIDDEN_GRID = (20, 40, 80)
+C_GRID = (1e-2, 1e-1, 1.0, 10.0, 1e2, 1e3, 1e4)
+FOLDS = 5
+#: Leverage hᵀ(HᵀH + I/C)⁻¹h up to which the residual acts in full: this quantile of the training rows'.
+LEVERAGE_QUANTILE = 0.99
+
+_DAGGER = re.compile(r"@dagger\d+$")
+
+
+def source_run(name: str) -> str:
+    """The scenario a table row comes from: the run name without a DAgger suffix ``@dagger<i>``."""
+    return _DAGGER.sub("", str(name))
+
+
+@dataclass(frozen=True)
+class DynamicsResidual:
+    """A fitted residual ELM (SI in, SI out).
+
+    Attributes
+    ----------
+    inputs, outputs
+        Standardisers of `INPUTS` and `TARGETS`.
+    weights, biases, beta
+        Hidden layer (L, 4), (L,) and output weights (L, 2), standardised units.
+    cov
+        ``(HᵀH + I/C)⁻¹`` (L, L) of the final fit (the ridge posterior's shape).
+    noise_var
+        σ_n² per output: held-out mean squared error on the grouped folds, standardised.
+    leverage_ref
+        `LEVERAGE_QUANTILE` of the training rows' leverage: beyond it the residual is scaled
+        down by ``leverage_ref / leverage`` (`weight`).
+    nominal_ms, residual_ms
+        Held-out mean square of the nominal error e0 (the target) and of e1 = e0 - r, SI per
+        output: the online trust starts from them.
+    c, n_hidden
+        The ridge coefficient and hidden size chosen.
+    gain
+        Multiplier of the whole residual in the MPC (selected on the training runs, 0 among
+        the candidates).
+    meta
+        Training summary (rows, runs, validation scores).
+    """
+
+    inputs: Standardiser
+    outputs: Standardiser
+    weights: np.ndarray
+    biases: np.ndarray
+    beta: np.ndarray
+    cov: np.ndarray
+    noise_var: np.ndarray
+    leverage_ref: float
+    nominal_ms: np.ndarray
+    residual_ms: np.ndarray
+    c: float
+    n_hidden: int
+    gain: float = 1.0
+    meta: dict = field(default_factory=dict)
+
+    def hidden(self, x: np.ndarray) -> np.ndarray:
+        """Hidden layer output h for SI inputs x (n, 4) or (4,)."""
+        return hidden_output(self.inputs.transform(x), self.weights, self.biases)
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """r(x) in SI, (n, 2) or (2,)."""
+        return self.outputs.inverse(self.hidden(x) @ self.beta)
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """∂r/∂x (2, 4) in SI at one input x (4,): ``βᵀ diag(h(1 - h)) W`` through the standardisations."""
+        h = self.hidden(np.asarray(x, dtype=float))
+        inner = (self.beta * (h * (1.0 - h))[:, None]).T @ self.weights  # (2, 4), standardised
+        return self.outputs.scale[:, None] * inner / self.inputs.scale[None, :]
+
+    def leverage(self, x: np.ndarray) -> np.ndarray:
+        """hᵀ (HᵀH + I/C)⁻¹ h per row."""
+        h = np.atleast_2d(self.hidden(x))
+        return np.einsum("ij,jk,ik->i", h, self.cov, h)
+
+    def variance(self, x: np.ndarray) -> np.ndarray:
+        """Ridge posterior predictive variance ``σ_n² (1 + hᵀ(HᵀH + I/C)⁻¹h)`` in SI, (n, 2)."""
+        return (self.noise_var * self.outputs.scale ** 2)[None, :] * (1.0 + self.leverage(x))[:, None]
+
+    def weight(self, x: np.ndarray) -> np.ndarray:
+        """The uncertainty weight of each row: 1 within the training leverage, ``leverage_ref / leverage`` past it."""
+        return np.minimum(1.0, self.leverage_ref / np.maximum(self.leverage(x), 1e-300))
+
+
+def _check(x: np.ndarray, y: np.ndarray, runs: np.ndarray) -> None:
+    if x.ndim != 2 or x.shape[1] != len(INPUTS):
+        raise UsageError(f"dynamics residual: inputs must be (n, {len(INPUTS)}), got {x.shape}")
+    if y.shape != (x.shape[0], len(TARGETS)) or runs.shape != (x.shape[0],):
+        raise UsageError(f"dynamics residual: targets / runs do not match {x.shape[0]} rows")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise UsageError("dynamics residual: non-finite inputs or targets")
+    if len(set(source_run(r) for r in runs)) < 2:
+        raise UsageError("dynamics residual: needs rows from at least two source runs (grouped folds)")
+
+
+def fit_dynamics_residual(x: np.ndarray, y: np.ndarray, runs, *, seed: int = 0,
+                          hidden_grid: tuple[int, ...] = HIDDEN_GRID, c_grid: tuple[float, ...] = C_GRID,
+                          folds: int = FOLDS) -> DynamicsResidual:
+    """Fit the residual ELM; hidden size and C by the grouped-fold mean squared error.
+
+    Parameters
+    ----------
+    x
+        `INPUTS` per row, SI (n, 4).
+    y
+        `TARGETS` per row: x_next - F_d(x, u) of the vy (m/s) and r (rad/s) rows, (n, 2).
+    runs
+        Run name of each row (DAgger rows ``<run>@dagger<i>`` are grouped with ``<run>``).
+    seed
+        Seed of the random hidden layers.
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    runs = np.asarray([str(r) for r in runs])
+    _check(x, y, runs)
+    source = np.array([source_run(r) for r in runs])
+    ids = np.array(sorted(set(source.tolist())))
+    rng = np.random.default_rng([seed, 24])
+    groups = np.array_split(rng.permutation(ids), min(folds, ids.size))
+    fin, fout = Standardiser.fit(x), Standardiser.fit(y)
+    z, t = fin.transform(x), fout.transform(y)
+    scores: dict[tuple[int, float], np.ndarray] = {}
+    for n_hidden in hidden_grid:
+        for fold, g in enumerate(groups):
+            va = np.isin(source, g)
+            w_rng = np.random.default_rng([seed, n_hidden, fold])
+            w, b = w_rng.uniform(-1, 1, (n_hidden, z.shape[1])), w_rng.uniform(-1, 1, n_hidden)
+            h_tr, h_va = hidden_output(z[~va], w, b), hidden_output(z[va], w, b)
+            for c, beta in zip(c_grid, ridge_path(h_tr, t[~va], c_grid)):
+                err = np.mean((t[va] - h_va @ beta) ** 2, axis=0)
+                scores[(n_hidden, c)] = scores.get((n_hidden, c), 0.0) + err * va.sum() / len(z)
+    (n_hidden, c), best = min(scores.items(), key=lambda kv: float(np.mean(kv[1])))
+    w_rng = np.random.default_rng([seed, n_hidden])
+    w, b = w_rng.uniform(-1, 1, (n_hidden, z.shape[1])), w_rng.uniform(-1, 1, n_hidden)
+    h = hidden_output(z, w, b)
+    gram = h.T @ h + np.eye(n_hidden) / c
+    cov = np.linalg.inv(gram)
+    beta = cov @ (h.T @ t)
+    lev = np.einsum("ij,jk,ik->i", h, cov, h)
+    model = DynamicsResidual(
+        inputs=fin, outputs=fout, weights=w, biases=b, beta=beta, cov=cov, noise_var=np.asarray(best),
+        leverage_ref=float(np.quantile(lev, LEVERAGE_QUANTILE)), nominal_ms=np.mean(y ** 2, axis=0),
+        residual_ms=np.asarray(best) * fout.scale ** 2, c=float(c), n_hidden=int(n_hidden),
+        meta={"rows": int(len(z)), "runs": int(ids.size), "heldout_r2": (1.0 - np.asarray(best)).tolist()},
+    )
+    logger.info("dynamics residual: L = %d, C = %g, held-out R^2 %s on %d rows / %d runs", n_hidden, c,
+                np.round(1.0 - np.asarray(best), 3).tolist(), len(z), ids.size)
+    return model
