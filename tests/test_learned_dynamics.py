@@ -16,7 +16,7 @@ from predcomp.control.ltv_mpc import LtvMpc, _nominal_step
 from predcomp.control.mpc import MpcConfig
 from predcomp.control.prediction_model import _D, _NZ, _R, _VY
 from predcomp.errors import UsageError
-from predcomp.learning.dynamics import INPUTS, fit_dynamics_residual, source_run
+from predcomp.learning.dynamics import INPUTS, MIRROR, fit_dynamics_residual, source_run
 from predcomp.learning.elm import hidden_output
 from predcomp.vehicle.bicycle import ModelMismatch, apply_mismatch
 from predcomp.vehicle.vehicles import bicycle_params, preset
@@ -30,7 +30,7 @@ def _synthetic(n: int = 600, seed: int = 1):
     rng = np.random.default_rng(seed)
     x = np.column_stack([rng.uniform(15, 25, n), rng.uniform(-0.5, 0.5, n), rng.uniform(-0.4, 0.4, n),
                          rng.uniform(-0.05, 0.05, n)])
-    y = np.column_stack([0.02 * np.tanh(3 * x[:, 1]) - 0.3 * x[:, 3], 0.01 * np.sin(4 * x[:, 2]) + 0.1 * x[:, 3] ** 2])
+    y = np.column_stack([0.02 * np.tanh(3 * x[:, 1]) - 0.3 * x[:, 3], 0.01 * np.sin(4 * x[:, 2]) + 20.0 * x[:, 3] ** 3])
     runs = np.array(["a", "b", "c", "d", "a@dagger1", "b@dagger1"])[np.arange(n) % 6]
     return x, y, runs
 
@@ -39,6 +39,13 @@ def _synthetic(n: int = 600, seed: int = 1):
 def fitted():
     x, y, runs = _synthetic()
     return fit_dynamics_residual(x, y, runs, hidden_grid=(20, 40), c_grid=(1.0, 100.0, 1e4)), x, y
+
+
+def test_the_residual_is_odd_in_the_lateral_states(fitted):
+    model = fitted[0]
+    x = np.array([[18.0, 0.2, -0.1, 0.02], [22.0, 0.0, 0.0, 0.0]])
+    assert model.predict(x * MIRROR) == pytest.approx(-model.predict(x), abs=1e-15)
+    assert model.predict(x[1]) == pytest.approx(np.zeros(2), abs=1e-15)  # exactly zero driving straight
 
 
 def test_source_run_strips_the_dagger_suffix_only():
@@ -77,7 +84,8 @@ def test_jacobian_matches_finite_differences_and_the_compiled_kernel(fitted):
 
 def test_variance_is_the_ridge_posterior(fitted):
     model, x, _ = fitted
-    h = hidden_output(model.inputs.transform(x), model.weights, model.biases)
+    both = np.r_[x, x * MIRROR]  # the fit sees every row and its mirror image
+    h = hidden_output(model.inputs.transform(both), model.weights, model.biases)
     gram = h.T @ h + np.eye(model.n_hidden) / model.c
     assert model.cov @ gram == pytest.approx(np.eye(model.n_hidden), abs=1e-6)
     far = np.array([[20.0, 3.0, 3.0, 0.4]])  # far outside the data: the posterior widens

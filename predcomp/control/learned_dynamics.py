@@ -43,7 +43,27 @@ def _nominal_lateral_next(pv, lag, vx, vxt, vy, r, delta, u, dt):
 
 @numba.njit(cache=True)
 def _elm(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac):
-    """r(x) (SI) into res, ∂r/∂x into jac (2, 4); returns the leverage hᵀ cov h."""
+    """The odd residual ``(f(x) - f(Sx)) / 2`` (`predcomp.learning.dynamics.DynamicsResidual.predict`)
+    into res, its Jacobian into jac (2, 4); returns the larger leverage of x and Sx."""
+    xm = np.empty(4)
+    xm[0] = x[0]
+    for i in range(1, 4):
+        xm[i] = -x[i]
+    r2 = np.empty(2)
+    j2 = np.empty((2, 4))
+    lev = _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac)
+    lev_m = _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, xm, r2, j2)
+    for o in range(2):
+        res[o] = 0.5 * (res[o] - r2[o])
+        jac[o, 0] = 0.5 * (jac[o, 0] - j2[o, 0])
+        for i in range(1, 4):
+            jac[o, i] = 0.5 * (jac[o, i] + j2[o, i])
+    return max(lev, lev_m)
+
+
+@numba.njit(cache=True)
+def _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac):
+    """f(x) (SI) of the ELM into res, ∂f/∂x into jac (2, 4); returns the leverage hᵀ cov h."""
     nh = W.shape[0]
     h = np.empty(nh)
     s = np.empty(4)

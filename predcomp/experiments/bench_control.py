@@ -262,3 +262,66 @@ __all__ = [
     "FIELDS", "MpcTiming", "cvxpy_step", "dlc_course", "mpc_closed_loop", "mpc_solver_comparison",
     "plant_cost", "plant_seconds_per_sim_second",
 ]
+
+
+# ------------------------------------------------------------------ learned dynamics
+
+def _drive(controller, course, veh, cfg, speed_mps: float, seconds: float) -> list[dict]:
+    """Rows of one closed-loop run of a controller stack through ``course`` (no SUMO)."""
+    from predcomp.sim.driver import EgoDriver
+
+    driver = EgoDriver(course, veh, controller, 1.0, cfg.dt_s, speed_mps, 0.0, cfg.horizon_steps)
+    rows = []
+    for _ in range(int(round(seconds / cfg.dt_s))):
+        row, outcome = driver.step()
+        rows.append(row)
+        if outcome is not None:
+            break
+    return rows
+
+
+def dynamics_step(repeats: int = 3, speed_mps: float = 75.0 / 3.6) -> dict[str, Any]:
+    """The controller step of ``mpc+elm-dynamics`` (and of ``mpc-true``) on the paper's DLC, ms.
+
+    The residual is fitted here on dithered runs (``mpc+prbs``) of the half and the full DLC
+    (one hidden size and C: the cost, not the accuracy, is measured); the MPC at the tuned
+    weights (r 800, N 35) with the paper's mismatch. Per stack: p50 / p99 / p99.9 / max of
+    the whole stack's step (model rollout and linearisation, condensing, QP, trust), the
+    first 5 steps of each run skipped.
+    """
+    import pandas as pd
+
+    from predcomp.control.controllers import DYNAMICS_KIND, make_controller
+    from predcomp.control.learned_dynamics import residual_targets
+    from predcomp.control.mpc import MpcConfig
+    from predcomp.learning.dynamics import INPUTS, TARGETS, fit_dynamics_residual
+    from predcomp.vehicle import vehicles
+    from predcomp.vehicle.bicycle import ModelMismatch, apply_mismatch
+
+    veh = vehicles.preset("d_class_sedan")
+    params = vehicles.bicycle_params(veh)
+    mismatch = ModelMismatch(cg_shift_m=0.25, cornering_stiffness_scale=1.3)
+    cfg = MpcConfig(horizon_steps=35, r_steer_rate=800.0)
+    seconds = 180.0 / speed_mps
+
+    def stack(name: str, est=None):
+        return make_controller(name, params, mismatch, cfg, estimators=est, vehicle=veh, mu=1.0)
+
+    tables = []
+    for scale in (0.5, 1.0):
+        rows = _drive(stack("mpc+prbs"), dlc_course(scale), veh, cfg, speed_mps, seconds)
+        tables.append(pd.DataFrame(rows).assign(run=f"dlc{scale:g}"))
+    t = residual_targets(pd.concat(tables, ignore_index=True), apply_mismatch(params, mismatch), cfg)
+    model = fit_dynamics_residual(t[list(INPUTS)].to_numpy(float), t[list(TARGETS)].to_numpy(float),
+                                  t["run"].to_numpy(), hidden_grid=(80,), c_grid=(10.0,))
+    out: dict[str, Any] = {"hidden_nodes": model.n_hidden, "horizon_steps": cfg.horizon_steps}
+    for name, est in (("mpc+elm-dynamics", {DYNAMICS_KIND: model}), ("mpc-true", None)):
+        ms = []
+        for _ in range(repeats):
+            ms += [r["controller_ms"] for r in _drive(stack(name, est), dlc_course(1.0), veh, cfg, speed_mps,
+                                                      seconds)[5:]]
+        a = np.asarray(ms)
+        out[name] = {"steps": int(a.size), "p50_ms": float(np.percentile(a, 50)),
+                     "p99_ms": float(np.percentile(a, 99)), "p999_ms": float(np.percentile(a, 99.9)),
+                     "max_ms": float(a.max())}
+    return out

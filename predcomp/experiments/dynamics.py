@@ -12,7 +12,8 @@ on training scenarios only:
   added (``<run>@dagger<i>``, grouped with ``<run>`` in the folds), refit;
 - the gain (`select_gain`): `GAINS`, zero among them, each run on every training scenario
   without dither, paired with ``mpc``; the smallest geometric mean of the RMS ratio among
-  the gains with no training run worse than ``mpc`` (zero when none qualifies).
+  the gains with no training run worse than ``mpc`` (by more than `HARM_TOL`; zero when
+  none qualifies).
 """
 
 from __future__ import annotations
@@ -36,7 +37,10 @@ logger = logging.getLogger(__name__)
 
 STACK = "mpc+elm-dynamics"
 DAGGER_ITERATIONS = 1
-GAINS = (0.0, 0.5, 1.0)
+GAINS = (0.0, 0.25, 0.5, 0.75, 1.0)
+#: A training run counts as worse than ``mpc`` past this share of its RMS error (and 0.1 mm).
+HARM_TOL = 0.02
+HARM_FLOOR_M = 1e-4
 
 
 def targets_of(scenarios: list[Scenario], controller: str, estimators: dict | None = None,
@@ -91,10 +95,12 @@ def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[
             rows.append({"gain": g, "run": sc.name, "rms_lat_err_m": rms, "mpc_rms_lat_err_m": base[sc.name],
                          "ratio": rms / base[sc.name] if base[sc.name] > 0 else math.nan})
     table = pd.DataFrame(rows)
-    summary = table.groupby("gain")["ratio"].agg(geo_mean=lambda r: float(np.exp(np.mean(np.log(r)))),
-                                                 worst="max")
-    ok = summary[summary["worst"] <= 1.0]
+    table["worse"] = (table["rms_lat_err_m"] - table["mpc_rms_lat_err_m"]
+                      > np.maximum(HARM_TOL * table["mpc_rms_lat_err_m"], HARM_FLOOR_M))
+    summary = table.groupby("gain").agg(geo_mean=("ratio", lambda r: float(np.exp(np.mean(np.log(r.dropna()))))),
+                                        worst=("ratio", "max"), worse_runs=("worse", "sum"))
+    ok = summary[summary["worse_runs"] == 0]
     chosen = float(ok["geo_mean"].idxmin()) if not ok.empty else 0.0
     say(f"dynamics: gain {chosen:g} (geometric mean of the RMS ratio to mpc per gain: "
-        + ", ".join(f"{g:g}: {v:.3f} (worst {w:.3f})" for g, v, w in summary.itertuples()) + ")")
+        + ", ".join(f"{g:g}: {v:.3f} (worst {w:.3f}, {n} worse)" for g, v, w, n in summary.itertuples()) + ")")
     return dataclasses.replace(model, gain=chosen), table

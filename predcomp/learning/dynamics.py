@@ -36,6 +36,9 @@ FOLDS = 5
 #: Leverage hᵀ(HᵀH + I/C)⁻¹h up to which the residual acts in full: this quantile of the training rows'.
 LEVERAGE_QUANTILE = 0.99
 
+#: Sign of each input under a left-right mirror of the car's motion (speed kept).
+MIRROR = np.array([1.0, -1.0, -1.0, -1.0])
+
 _DAGGER = re.compile(r"@dagger\d+$")
 
 
@@ -92,20 +95,34 @@ class DynamicsResidual:
         """Hidden layer output h for SI inputs x (n, 4) or (4,)."""
         return hidden_output(self.inputs.transform(x), self.weights, self.biases)
 
-    def predict(self, x: np.ndarray) -> np.ndarray:
-        """r(x) in SI, (n, 2) or (2,)."""
+    def _raw(self, x: np.ndarray) -> np.ndarray:
         return self.outputs.inverse(self.hidden(x) @ self.beta)
 
-    def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """∂r/∂x (2, 4) in SI at one input x (4,): ``βᵀ diag(h(1 - h)) W`` through the standardisations."""
+    def _raw_jacobian(self, x: np.ndarray) -> np.ndarray:
         h = self.hidden(np.asarray(x, dtype=float))
         inner = (self.beta * (h * (1.0 - h))[:, None]).T @ self.weights  # (2, 4), standardised
         return self.outputs.scale[:, None] * inner / self.inputs.scale[None, :]
 
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """r(x) in SI, (n, 2) or (2,): the ELM made odd in the lateral states, ``(f(x) - f(Sx)) / 2``
+        (`MIRROR`: the car is left-right symmetric, so the residual of a mirrored state is the
+        mirrored residual, and it is exactly zero driving straight)."""
+        x = np.asarray(x, dtype=float)
+        return 0.5 * (self._raw(x) - self._raw(x * MIRROR))
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """∂r/∂x (2, 4) in SI at one input x (4,): ``βᵀ diag(h(1 - h)) W`` through the standardisations,
+        at x and at its mirror (`predict`)."""
+        x = np.asarray(x, dtype=float)
+        return 0.5 * (self._raw_jacobian(x) - self._raw_jacobian(x * MIRROR) * MIRROR[None, :])
+
     def leverage(self, x: np.ndarray) -> np.ndarray:
-        """hᵀ (HᵀH + I/C)⁻¹ h per row."""
-        h = np.atleast_2d(self.hidden(x))
-        return np.einsum("ij,jk,ik->i", h, self.cov, h)
+        """hᵀ (HᵀH + I/C)⁻¹ h per row (the larger of x's and its mirror's)."""
+        def lev(v):
+            h = np.atleast_2d(self.hidden(v))
+            return np.einsum("ij,jk,ik->i", h, self.cov, h)
+        x = np.asarray(x, dtype=float)
+        return np.maximum(lev(x), lev(x * MIRROR))
 
     def variance(self, x: np.ndarray) -> np.ndarray:
         """Ridge posterior predictive variance ``σ_n² (1 + hᵀ(HᵀH + I/C)⁻¹h)`` in SI, (n, 2)."""
@@ -140,6 +157,7 @@ def fit_dynamics_residual(x: np.ndarray, y: np.ndarray, runs, *, seed: int = 0,
         `TARGETS` per row: x_next - F_d(x, u) of the vy (m/s) and r (rad/s) rows, (n, 2).
     runs
         Run name of each row (DAgger rows ``<run>@dagger<i>`` are grouped with ``<run>``).
+        The rows are fitted with their mirror images (`MIRROR`).
     seed
         Seed of the random hidden layers.
     """
@@ -147,6 +165,8 @@ def fit_dynamics_residual(x: np.ndarray, y: np.ndarray, runs, *, seed: int = 0,
     y = np.asarray(y, dtype=float)
     runs = np.asarray([str(r) for r in runs])
     _check(x, y, runs)
+    # every row and its mirror image (`MIRROR`; the residual is odd): one group in the folds
+    x, y, runs = np.r_[x, x * MIRROR], np.r_[y, -y], np.r_[runs, runs]
     source = np.array([source_run(r) for r in runs])
     ids = np.array(sorted(set(source.tolist())))
     rng = np.random.default_rng([seed, 24])
