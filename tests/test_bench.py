@@ -24,7 +24,8 @@ KEYS = ("controller_step_p50_ms", "controller_step_p99_ms", "controller_step_p99
         "overhead_vs_bare_sumo_dense", "extra_step_ms_dense", "loop_overhead_ratio",
         "extra_step_ms_100_veh", "extra_step_ms_1000_veh", "extra_step_growth", "elm_train_ms", "sklearn_mlp_train_ms",
         "elm_vs_sklearn_mlp_train_ratio", "elm_test_rmse_mm", "sklearn_mlp_test_rmse_mm",
-        "elm_predict_us", "batch_speedup_2_workers")
+        "elm_predict_us", "batch_speedup_2_workers", "dynamics_step_p50_ms", "dynamics_step_p99_ms",
+        "dynamics_step_p999_ms")
 
 
 @pytest.fixture(scope="module")

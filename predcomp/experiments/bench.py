@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from predcomp.experiments.bench_batch import batch_speedup
-from predcomp.experiments.bench_control import _p, mpc_closed_loop, mpc_solver_comparison, plant_cost
+from predcomp.experiments.bench_control import _p, dynamics_step, mpc_closed_loop, mpc_solver_comparison, plant_cost
 from predcomp.experiments.bench_estimators import estimator_cost
 from predcomp.experiments.bench_loop import (
     FREE_FLOW,
@@ -48,6 +48,7 @@ TARGETS: dict[str, str] = {
     "extra_step_ms_100_veh": "", "extra_step_ms_1000_veh": "", "extra_step_growth": "<= 1.2", "elm_train_ms": "",
     "sklearn_mlp_train_ms": "", "elm_vs_sklearn_mlp_train_ratio": ">= 100",
     "elm_test_rmse_mm": "", "sklearn_mlp_test_rmse_mm": ">= elm_test_rmse_mm", "elm_predict_us": "", "batch_speedup_2_workers": ">= 1.8",
+    "dynamics_step_p50_ms": "", "dynamics_step_p99_ms": "<= 1", "dynamics_step_p999_ms": "",
 }
 
 
@@ -201,6 +202,12 @@ def run_bench(settings: BenchSettings | None = None,
 
         say("MPC step per QP backend, side by side (DAQP, OSQP)")
         details["mpc_solvers"] = mpc_solver_comparison(repeats=s.mpc_repeats)
+
+        say("controller step with the learned dynamics in the prediction (mpc+elm-dynamics, paper DLC)")
+        ds = dynamics_step(repeats=s.mpc_repeats)
+        for q in ("p50", "p99", "p999"):
+            out[f"dynamics_step_{q}_ms"] = ds["mpc+elm-dynamics"][f"{q}_ms"]
+        details["dynamics"] = ds
 
         say("plant RK4 substep")
         pc = plant_cost(sim_s=s.plant_sim_s, repeats=s.plant_repeats)

@@ -79,24 +79,36 @@ def train(training: list[Scenario], seed: int = 0, iterations: int = DAGGER_ITER
 
 
 def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[float, ...] = GAINS,
-                progress: Callable[[str], None] | None = None) -> tuple[DynamicsResidual, pd.DataFrame]:
-    """The model with the selected gain, and the table of every gain's training RMS ratios."""
+                progress: Callable[[str], None] | None = None,
+                harm_reference: str = "mpc") -> tuple[DynamicsResidual, pd.DataFrame]:
+    """The model with the selected gain, and the table of every gain's training RMS ratios.
+
+    ``harm_reference="mpc"``: a run is worse when it is worse than ``mpc`` (the rule as
+    stated). ``"ceiling"``: worse than both ``mpc`` and the true-model ceiling ``mpc-true`` at
+    the same weights (where a perfect model tracks worse than ``mpc``, the weights, not the
+    model, make the difference; measured on `train_dlc_half_55kmh`: ceiling +9 % RMS).
+    """
     from predcomp.experiments.runs import run_metrics
 
     say = progress or (lambda line: None)
     if 0.0 not in gains:
         raise ValueError("the gain candidates must include 0")
+    if harm_reference not in ("mpc", "ceiling"):
+        raise ValueError(f"harm_reference must be 'mpc' or 'ceiling', got {harm_reference!r}")
     base = {sc.name: run_metrics(sc, "mpc", {})["rms_lat_err_m"] for sc in training}
+    bound = dict(base) if harm_reference == "mpc" else {
+        sc.name: max(base[sc.name], run_metrics(sc, "mpc-true", {})["rms_lat_err_m"]) for sc in training}
     rows = []
     for g in gains:
         est = {DYNAMICS_KIND: dataclasses.replace(model, gain=float(g))}
         for sc in training:
             rms = run_metrics(sc, STACK, est)["rms_lat_err_m"]
             rows.append({"gain": g, "run": sc.name, "rms_lat_err_m": rms, "mpc_rms_lat_err_m": base[sc.name],
+                         "bound_rms_lat_err_m": bound[sc.name],
                          "ratio": rms / base[sc.name] if base[sc.name] > 0 else math.nan})
     table = pd.DataFrame(rows)
-    table["worse"] = (table["rms_lat_err_m"] - table["mpc_rms_lat_err_m"]
-                      > np.maximum(HARM_TOL * table["mpc_rms_lat_err_m"], HARM_FLOOR_M))
+    table["worse"] = (table["rms_lat_err_m"] - table["bound_rms_lat_err_m"]
+                      > np.maximum(HARM_TOL * table["bound_rms_lat_err_m"], HARM_FLOOR_M))
     summary = table.groupby("gain").agg(geo_mean=("ratio", lambda r: float(np.exp(np.mean(np.log(r.dropna()))))),
                                         worst=("ratio", "max"), worse_runs=("worse", "sum"))
     ok = summary[summary["worse_runs"] == 0]

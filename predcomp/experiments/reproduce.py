@@ -29,8 +29,9 @@ import numpy as np
 import pandas as pd
 
 from predcomp.control.compensator import DEFAULT_INJECTION_GAIN, DEFAULT_LIMIT_RAD
+from predcomp.control.controllers import DYNAMICS_KIND
 from predcomp.errors import UsageError
-from predcomp.experiments import loop_gain, residual, robust, tuning
+from predcomp.experiments import dynamics, loop_gain, residual, robust, tuning
 from predcomp.experiments.regime import REGIME_GRID, regime_map, regime_markdown
 from predcomp.experiments.results import write_atomic, write_run
 from predcomp.experiments.runs import collect, maneuver_metrics, run_metrics
@@ -55,7 +56,7 @@ TEST_SCENARIOS = {"": REPO / "scenarios" / "paper_dlc_75kmh.toml",
 GENERALISATION_SCENARIO = REPO / "scenarios" / "motorway_curve.toml"
 SWEEP_SCENARIO = "train_dlc_075_70kmh"
 CLOSED_LOOP = ("mpc", "mpc-ideal", "mpc-true", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model",
-               "mpc+linear-model", "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model")
+               "mpc+linear-model", "mpc+elm-residual", "mpc+elm-dynamics", "mpc+oracle", "mpc+oracle-model")
 #: Compensator settings of the reproduction, chosen with the true error (oracle) on the
 #: training scenarios and validation DLCs at other speeds / amplitudes, never on the test
 #: runs (`predcomp.control.compensator` module doc), for the MPC with its default weights:
@@ -207,6 +208,8 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     residual_table, models[residual.KIND], dagger_history = residual.dagger(training, train_df, s.train,
                                                                           progress=say)
     save_model(out / f"{residual.KIND}.npz", models[residual.KIND])
+    dyn_model = _dynamics(training, s.train.seed, say)
+    closed_models = {**models, DYNAMICS_KIND: dyn_model}  # the estimation rows below are the error estimators'
     inv_settings = dataclasses.replace(s.train, feature_set="invariant")
     inv_models = {k: f.model for k, f in fit_final(train_df, inv_settings, kinds=("elm", "linear")).items()}
     for kind, model in inv_models.items():
@@ -284,7 +287,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     for prefix, sc in tests.items():
         for ctrl in s.controllers:
             say(f"closed loop: {sc.name} with {ctrl}")
-            r = run_scenario(for_controller(sc, ctrl), ctrl, estimators=models)
+            r = run_scenario(for_controller(sc, ctrl), ctrl, estimators=closed_models)
             write_run(out / "runs" / f"{sc.name}__{ctrl}", r.trace, r.metrics)
             runs_rows.append({"variant": prefix or "paper_", "scenario": sc.name, "controller": ctrl,
                               **maneuver_metrics(r.trace, sc, r.outcome.status)})
@@ -339,8 +342,10 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     base = tests.get("half_", next(iter(tests.values()), None))
     regime = (regime_map(base, list(tests.values()), models, s.regime_grid, progress=say, adjust=for_controller)
               if base is not None and s.regime_grid else pd.DataFrame())
-    robust_rows, conditions = _robust(s, training, {"paper": train_df, "residual": residual_table}, say,
-                                      with_spec, for_controller)
+    result["dynamics"] = {"gain": dyn_model.gain, "hidden_nodes": dyn_model.n_hidden, "c": dyn_model.c,
+                          **dyn_model.meta}
+    robust_rows, conditions = _robust(s, training, {"paper": train_df, "residual": residual_table,
+                                                    "dynamics": dyn_model}, say, with_spec, for_controller)
     result["mpc_settings"] = {family: {k: getattr(tuning.with_mpc(next(iter(tests.values())), v).mpc, k)
                                        for k in tuning.GRID} for family, v in chosen.items()} if tests else {}
     if not robust_rows.empty:
@@ -365,6 +370,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
         write_atomic(out / "readme_table.md", _settings_line(result.get("mpc_settings", {})) + " "
                      + _compensation_line(compensation) + "\n\n"
                      + robust.markdown_table(result["robust"], conditions) + "\n")
+        write_atomic(out / "gap_table.md", robust.gap_table(result["robust"], conditions) + "\n")
     if sweep_rows:
         write_atomic(out / "kp_sweep.csv", pd.DataFrame(sweep_rows).to_csv(index=False, float_format="%.6g"))
     write_json(out / "paper_comparison.json", result)
@@ -419,10 +425,18 @@ def _robust(s: ReproduceSettings, training: list[Scenario], default_tables: dict
         on_vehicle = [robust.on_vehicle(sc, name) for sc in training]
         paper, _ = collect(on_vehicle)
         aggregated, _, _ = residual.dagger(on_vehicle, paper, s.train, progress=say)
-        tables[name] = {"paper": paper, "residual": aggregated}
+        tables[name] = {"paper": paper, "residual": aggregated,
+                        "dynamics": _dynamics(on_vehicle, s.train.seed, say)}
     runs = robust.perturbations(s.robust_runs, s.train.seed)
     return robust.run_conditions(conditions, tables, s.train, runs, s.workers, say,
                                  adjust=lambda sc, ctrl: for_controller(with_spec(sc), ctrl)), conditions
+
+
+def _dynamics(training: list[Scenario], seed: int, say):
+    """The learned-dynamics stack's residual on these training runs, its gain selected
+    (`predcomp.experiments.dynamics`: dithered data, DAgger, the gain with zero among the candidates)."""
+    model, _ = dynamics.train(training, seed, progress=say)
+    return dynamics.select_gain(training, model, progress=say)[0]
 
 
 def _with_kp_multiple(sc: Scenario, multiple: float) -> Scenario:

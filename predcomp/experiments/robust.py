@@ -37,10 +37,10 @@ SCENARIOS = REPO / "scenarios"
 #: Controllers run on every condition (the estimator-free ones are the references:
 #: the MPC alone, the MPC with the plant's own parameters, the true error).
 CONTROLLERS = ("mpc", "mpc-ideal", "mpc-true", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model", "mpc+linear-model",
-               "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model")
+               "mpc+elm-residual", "mpc+elm-dynamics", "mpc+oracle", "mpc+oracle-model")
 #: Lane keeping is the no-harm check: the MPC alone and every estimator-driven stack.
 LANE_KEEPING_CONTROLLERS = ("mpc", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model", "mpc+linear-model",
-                            "mpc+elm-residual")
+                            "mpc+elm-residual", "mpc+elm-dynamics")
 ESTIMATOR_FREE = ("mpc", "mpc-ideal", "mpc-true", "mpc+oracle", "mpc+oracle-model")
 SPEED_SPREAD = 0.005  # +-0.5 % of the condition's speed
 START_SPREAD_M = 2.0  # +-2 m of start position along the route
@@ -146,6 +146,8 @@ def fit_task(task: tuple) -> tuple:
     models = {k: f.model for k, f in fit_final(tables["paper"], seeded).items()}
     if tables.get("residual") is not None:
         models[residual.KIND] = residual.fit(tables["residual"], seeded)
+    if tables.get("dynamics") is not None:  # trained once per vehicle (its DAgger and gain are runs)
+        models["elm-dynamics"] = tables["dynamics"]
     return vehicle, seed, models
 
 
@@ -261,10 +263,48 @@ def summarise(rows: pd.DataFrame) -> dict[str, dict[str, dict]]:
                          beats_mpc_runs=int((red > 0).sum()))
             entry[ctrl] = d
         out[cond] = entry
+        for ctrl, d in entry.items():
+            if ctrl not in ("mpc", CEILING):
+                d["gap_closed"] = gap_closed(out, cond, ctrl)
     return out
 
 
-COMPENSATED = ("mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model", "mpc+linear-model", "mpc+elm-residual")
+COMPENSATED = ("mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model", "mpc+linear-model", "mpc+elm-residual",
+               "mpc+elm-dynamics")
+CEILING = "mpc-true"
+
+
+def gap_closed(robust: dict, cond: str, ctrl: str) -> float | None:
+    """``(e_mpc - e_stack) / (e_mpc - e_ceiling)`` on the median RMS errors (None where the ceiling
+    does not beat ``mpc``: then there is no gap to close)."""
+    e = robust.get(cond, {})
+    if not all(k in e for k in ("mpc", CEILING, ctrl)):
+        return None
+    gap = e["mpc"]["rms_median_m"] - e[CEILING]["rms_median_m"]
+    return (e["mpc"]["rms_median_m"] - e[ctrl]["rms_median_m"]) / gap if gap > 0 else None
+
+
+def gap_table(robust: dict, conditions: tuple[Condition, ...],
+              controllers: tuple[str, ...] = ("mpc-ideal", "mpc+elm", "mpc+elm-residual", "mpc+elm-dynamics")) -> str:
+    """Conditions x stacks: median RMS of ``mpc`` and of the ceiling ``mpc-true`` (same weights), then
+    each stack's median RMS and the gap it closes, `gap_closed` ("no gap": the ceiling does not beat ``mpc``)."""
+    lines = ["| condition | group | `mpc` RMS (m) | `mpc-true` RMS (m) | "
+             + " | ".join(f"`{c}` RMS (m), gap closed" for c in controllers) + " |",
+             "|" + "---|" * (4 + len(controllers))]
+    for c in conditions:
+        e = robust.get(c.name)
+        if not e or "mpc" not in e or CEILING not in e:
+            continue
+        cells = []
+        for k in controllers:
+            if k not in e:
+                cells.append("")
+                continue
+            g = gap_closed(robust, c.name, k)
+            cells.append(f"{e[k]['rms_median_m']:.4f}, " + (f"{g:+.2f}" if g is not None else "no gap"))
+        lines.append(f"| {c.name} | {c.group} | {e['mpc']['rms_median_m']:.4f} | {e[CEILING]['rms_median_m']:.4f} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def targets(robust: dict, conditions: tuple[Condition, ...]) -> dict[str, dict]:
