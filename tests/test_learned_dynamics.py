@@ -76,10 +76,10 @@ def test_jacobian_matches_finite_differences_and_the_compiled_kernel(fitted):
         assert jac[:, i] == pytest.approx(fd, rel=1e-5, abs=1e-8)
     res, jk = np.empty(2), np.empty((2, 4))
     lev = _elm(model.weights, model.biases, model.beta, model.inputs.mean, model.inputs.scale, model.outputs.mean,
-               model.outputs.scale, model.cov, x0, res, jk)
+               model.outputs.scale, np.linalg.cholesky(model.cov).T, x0, res, jk)
     assert res == pytest.approx(model.predict(x0), rel=1e-10, abs=1e-12)
     assert jk == pytest.approx(jac, rel=1e-10, abs=1e-12)
-    assert lev == pytest.approx(float(model.leverage(x0)[0]), rel=1e-10)
+    assert lev == pytest.approx(float(model.leverage(x0)[0]), rel=1e-5)  # through the factor of the inverse
 
 
 def test_variance_is_the_ridge_posterior(fitted):

@@ -63,7 +63,7 @@ def _elm(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac
 
 @numba.njit(cache=True)
 def _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac):
-    """f(x) (SI) of the ELM into res, ∂f/∂x into jac (2, 4); returns the leverage hᵀ cov h."""
+    """f(x) (SI) of the ELM into res, ∂f/∂x into jac (2, 4); returns the leverage hᵀ (UᵀU) h (``cov`` = U)."""
     nh = W.shape[0]
     h = np.empty(nh)
     s = np.empty(4)
@@ -88,12 +88,12 @@ def _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res,
         res[o] = out_mean[o] + out_scale[o] * res[o]
         for i in range(4):
             jac[o, i] *= out_scale[o] / in_scale[i]
-    lev = 0.0
+    lev = 0.0  # hᵀ cov h = |Uh|² with cov = UᵀU, U upper triangular (``cov`` holds U): half the products
     for j in range(nh):
         acc = 0.0
-        for k in range(nh):
+        for k in range(j, nh):
             acc += cov[j, k] * h[k]
-        lev += h[j] * acc
+        lev += acc * acc
     return lev
 
 
@@ -155,7 +155,7 @@ class LearnedLateral:
         m = model
         self._arrays = (np.ascontiguousarray(m.weights), np.ascontiguousarray(m.biases), np.ascontiguousarray(m.beta),
                         m.inputs.mean.astype(float), m.inputs.scale.astype(float), m.outputs.mean.astype(float),
-                        m.outputs.scale.astype(float), np.ascontiguousarray(m.cov))
+                        m.outputs.scale.astype(float), np.ascontiguousarray(np.linalg.cholesky(m.cov).T))
         self._alpha = min(1.0, dt_s / TRUST_TAU_S)
         self._norm = 1.0 / m.outputs.scale ** 2
         self.w_horizon = np.zeros(0)
