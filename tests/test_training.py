@@ -153,3 +153,12 @@ def test_heldout_residual_is_the_noise_the_fit_cannot_explain():
     rmse = elm.meta["heldout_rmse"]
     assert set(rmse) == set(TARGETS) and all(math.isfinite(v) and v >= 0 for v in rmse.values())
     assert 2e-4 <= rmse["pred_err_lat_m"] < 3e-4  # the ELM cannot beat the noise either (measured 0.211 mm)
+
+
+def test_folds_keep_a_run_and_its_dagger_rows_together():
+    from predcomp.learning.training import _folds
+
+    runs = np.array(["a", "b", "c", "a@dagger1", "b@dagger1", "c@dagger2"] * 5)
+    for train, val in _folds(len(runs), runs, 3, np.random.default_rng(0)):
+        base = lambda idx: {r.split("@")[0] for r in runs[idx]}  # noqa: E731
+        assert base(train).isdisjoint(base(val))

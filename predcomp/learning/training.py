@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from predcomp.errors import UsageError
+from predcomp.learning.dynamics import source_run
 from predcomp.learning.elm import Standardiser, fit_elm, hidden_output, ridge_path
 from predcomp.learning.estimators import BpSettings, EstimatorModel, data_hash, fit_bp, fit_linear, make_model
 from predcomp.learning.features import TARGETS, feature_names, trace_features, trace_targets
@@ -158,8 +159,10 @@ def run_split(runs: np.ndarray, fraction: float, rng: np.random.Generator,
 
 def _folds(n_rows: int, runs: np.ndarray | None, k: int, rng: np.random.Generator
            ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Validation folds over the training part: by run (grouped) or by row (random)."""
+    """Validation folds over the training part: by source run (grouped; a run's DAgger rows
+    ``<run>@dagger<i>`` in its fold, `predcomp.learning.dynamics.source_run`) or by row (random)."""
     if runs is not None:
+        runs = np.array([source_run(r) for r in runs.tolist()])
         ids = np.array(list(dict.fromkeys(runs.tolist())))
         if ids.size >= 2:
             groups = np.array_split(rng.permutation(ids), min(k, ids.size))
