@@ -44,7 +44,8 @@ def _nominal_lateral_next(pv, lag, vx, vxt, vy, r, delta, u, dt):
 @numba.njit(cache=True)
 def _elm(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac):
     """The odd residual ``(f(x) - f(Sx)) / 2`` (`predcomp.learning.dynamics.DynamicsResidual.predict`)
-    into res, its Jacobian into jac (2, 4); returns the larger leverage of x and Sx."""
+    into res, its Jacobian into jac (2, 4); returns the larger leverage of x and Sx (``cov``: the
+    upper Cholesky factor of the posterior covariance; an empty one skips the leverage, 0)."""
     xm = np.empty(4)
     xm[0] = x[0]
     for i in range(1, 4):
@@ -89,7 +90,7 @@ def _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res,
         for i in range(4):
             jac[o, i] *= out_scale[o] / in_scale[i]
     lev = 0.0  # hᵀ cov h = |Uh|² with cov = UᵀU, U upper triangular (``cov`` holds U): half the products
-    for j in range(nh):
+    for j in range(cov.shape[0]):
         acc = 0.0
         for k in range(j, nh):
             acc += cov[j, k] * h[k]
@@ -158,6 +159,8 @@ class LearnedLateral:
                         m.outputs.scale.astype(float), np.ascontiguousarray(np.linalg.cholesky(m.cov).T))
         self._alpha = min(1.0, dt_s / TRUST_TAU_S)
         self._norm = 1.0 / m.outputs.scale ** 2
+        self._no_cov = np.zeros((0, 0))  # `_elm` without the leverage
+        self._jac = np.empty((2, 4))
         self.w_horizon = np.zeros(0)
         self.reset()
 
@@ -192,7 +195,9 @@ class LearnedLateral:
             vx0, vy0, r0, d0, u0, vxt0 = self._last
             nvy, nr = _nominal_lateral_next(pv, lag, vx0, vxt0, vy0, r0, d0, u0, dt_s)
             e0 = np.array([vy - nvy, r - nr])
-            e1 = e0 - self.model.predict(np.array([vx0, vy0, r0, d0 if lag else u0]))
+            res = np.empty(2)
+            _elm(*self._arrays[:7], self._no_cov, np.array([vx0, vy0, r0, d0 if lag else u0]), res, self._jac)
+            e1 = e0 - res
             a = self._alpha
             self._e0 += a * (float(np.sum(e0 * e0 * self._norm)) - self._e0)
             self._e1 += a * (float(np.sum(e1 * e1 * self._norm)) - self._e1)
