@@ -62,7 +62,7 @@ def test_planned_states_start_at_the_step_and_agree_with_its_one_step_prediction
 def _cost(mpc: PathTrackingMpc, du: np.ndarray) -> float:
     """The QP's cost (paper eq. 5) of the rollout of ``du`` (path frame: e_y, e_psi)."""
     plan = mpc._plan
-    mpc._plan = (*plan[:7], du)
+    mpc._plan = (plan[0], du)  # (input memory u_m(t-1), planned increments)
     try:
         z = mpc.planned_states()
     finally:
@@ -87,7 +87,7 @@ def test_the_plan_is_the_optimum_of_its_own_rollout(discretisation):
             assert _cost(mpc, moved) > best
     # a model that is not the QP's (the input memory off by 1 mrad) is not optimal there
     plan = mpc._plan
-    mpc._plan = (*plan[:6], plan[6] + 1e-3, plan[7])
+    mpc._plan = (plan[0] + 1e-3, plan[1])
     shifted = mpc.planned_states()
     mpc._plan = plan
     assert np.max(np.abs(shifted[:, 3] - mpc.planned_states()[:, 3])) > 1e-4
@@ -161,3 +161,30 @@ def test_injection_path_is_the_plan_without_the_injected_estimate():
 def test_geometric_stack_has_only_the_reference():
     driver, _ = _driven("stanley", steps=3)
     assert set(driver.controller.plan_paths()) == {"reference"}
+
+
+def test_the_per_step_mpcs_plan_is_its_own_linearised_prediction():
+    """The true-model MPC's plan rolls out its per-step models: its first step is the step's
+    own one-step prediction, and the QP's optimum is the rollout's (moving an increment costs)."""
+    from predcomp.control.ltv_mpc import LtvMpc, TrueLateral
+    from predcomp.vehicle.vehicles import preset
+
+    cfg = MpcConfig(slip_envelope=False)
+    mpc = LtvMpc(PARAMS, cfg, TrueLateral(preset("d_class_sedan"), 1.0))
+    state = VehicleState(0.0, 0.05, 0.0, SPEED, 0.0, SPEED / 150.0, 0.02)
+    ref = ref_for(state, cfg)
+    for _ in range(2):  # the second step linearises along a real previous plan
+        res = mpc.step(state, ref)
+        assert res.ok
+    z = mpc.planned_states()
+    assert z.shape == (cfg.horizon_steps + 1, 8)
+    nxt = res.predicted_next
+    np.testing.assert_allclose([state.x_m + z[1, 0], state.y_m + z[1, 1], state.yaw_rad + z[1, 2]],
+                               [nxt.x_m, nxt.y_m, nxt.yaw_rad], atol=1e-9)
+    np.testing.assert_allclose([z[1, 5], z[1, 6]], [nxt.vy_mps, nxt.yaw_rate_radps], atol=1e-9)
+    du = res.du_sequence_rad
+    best = _cost(mpc, du)
+    for j in range(du.size):
+        moved = du.copy()
+        moved[j] += 1e-4
+        assert _cost(mpc, moved) > best
