@@ -11,7 +11,7 @@ import pytest
 
 from predcomp.control.controllers import DitherStack, make_controller
 from predcomp.control.learned_dynamics import (
-    LearnedLateral, _elm, _nominal_lateral_next, _plan_learned, residual_targets)
+    LearnedLateral, _elm, _nominal_lateral_next, residual_targets)
 from predcomp.control.ltv_mpc import LtvMpc, _nominal_step
 from predcomp.control.mpc import MpcConfig
 from predcomp.control.prediction_model import _D, _NZ, _R, _VY

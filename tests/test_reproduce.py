@@ -1,11 +1,11 @@
 """End to end in SUMO on short scenarios: collect, train, run --model, a small reproduce."""
 
-import dataclasses
 import json
 from pathlib import Path
 
 import pandas as pd
 import pytest
+import readme_table  # tests/ helper: the README's robust table
 
 from predcomp.cli import main
 from predcomp.experiments import robust
@@ -177,82 +177,28 @@ def test_regime_map_refuses_a_test_run_point(folders):
         regime_map(half, [half], {}, grid=((0.5, 75.0),), controllers=("mpc",))
 
 
-README = REPO / "README.md"
-
-
-def _readme_robust_rows() -> tuple[str, dict[str, list[str]]]:
-    import re
-
-    m = re.search(r"<!-- robust-table:begin -->\n(.*?)\n<!-- robust-table:end -->", README.read_text(), re.S)
-    assert m, "README lacks the robust table markers"
-    lines = [line for line in m.group(1).strip().splitlines() if line.startswith("|")]
-    rows = {}
-    for line in lines[2:]:
-        cells = [c.strip() for c in line.strip("|").split("|")]
-        rows[cells[0]] = cells
-    return lines[0], rows
-
-
-def _readme_mpc_settings() -> dict[str, dict[str, float]]:
-    """The tuned MPC settings the README's table was measured with (its settings line)."""
-    import re
-
-    text = README.read_text()
-    m = re.search(r"`mpc` and every compensated stack (.*?); `mpc-ideal` (.*?)\.(?: |\n)", text)
-    assert m, "README lacks the MPC settings line of the robust table"
-    c = re.search(r"Compensation \(selected on the training DLCs with the true error\): (.*?)\.\n", text)
-
-    def parse(text: str) -> dict[str, float]:
-        pairs = [p.split(" = ") for p in text.split(", ") if " = " in p]
-        return {k: (int(float(v)) if k.endswith("_steps") else float(v)) for k, v in pairs}
-    return {"mpc": parse(m.group(1)), "mpc-ideal": parse(m.group(2)),
-            "compensation": parse(c.group(1)) if c else {}}
-
-
-def _bracket(cell: str) -> tuple[float, float, float]:
-    """'+58 % [+55, +61]' or '0.058 [0.056, 0.061]' -> (median, p10, p90)."""
-    import re
-
-    nums = [float(x) for x in re.findall(r"[-+]?\d+(?:\.\d+)?", cell)[:3]]
-    return nums[0], nums[1], nums[2]
-
-
-def test_readme_robust_table_holds_on_a_rerun():
-    """The README's robust table is `reproduce`'s readme_table.md; a rerun of its half-DLC row
-    (shipped training runs, 10 perturbations, mpc and mpc+elm) lands within the stated spread."""
-    from predcomp.experiments import robust
-    from predcomp.experiments.runs import collect
-    from predcomp.scenario import load_scenarios
-
-    header, rows = _readme_robust_rows()
+def test_readme_robust_table_has_every_condition_and_the_generated_header():
+    header, rows = readme_table.robust_rows()
     conditions = robust.default_conditions()
     generated = robust.markdown_table({c.name: {"mpc": {"runs": 1, "unstable_runs": 0, "rms_median_m": 0.0,
                                                         "rms_p10_m": 0.0, "rms_p90_m": 0.0}}
                                        for c in conditions}, conditions)
     assert header == generated.splitlines()[0]
-    assert set(rows) == {c.name for c in conditions}  # every condition is in the README
-    half = next(c for c in conditions if c.name == "half_dlc_75kmh")
-    from predcomp.experiments.tuning import with_mpc
+    assert set(rows) == {c.name for c in conditions}
 
-    settings = _readme_mpc_settings()
-    tuned = settings["mpc"]
 
-    def as_measured(sc):
-        from predcomp.experiments.reproduce import SELECTED
+#: How far a rerun's median may sit from the README's (rounded) cell: half the cell's last
+#: digit, plus what moved between numpy's X86_V2 and X86_V3 kernels (RUN_TOLERANCE_NOTE).
+RMS_TOL_M = 0.0005 + 0.0
+REDUCTION_TOL_PP = 0.5 + 0.0
 
-        sc = with_mpc(sc, tuned)
-        spec = dataclasses.replace(sc.compensator, **{**SELECTED, **settings["compensation"]})
-        return dataclasses.replace(sc, compensator=spec)
-    train_df, _ = collect([as_measured(sc) for sc in load_scenarios([REPO / "scenarios" / "training"])])
-    runs = robust.perturbations(10, 0)
-    only = robust.Condition(half.name, half.group, half.scenario)
-    got = robust.summarise(robust.run_conditions((only,), {"d_class_sedan": train_df}, TrainSettings(), runs,
-                                                 workers=2, controllers=("mpc", "mpc+elm"),
-                                                 adjust=lambda sc, ctrl: as_measured(sc)))[half.name]
-    cols = header.strip("|").split("|")
-    mpc_col = next(i for i, c in enumerate(cols) if "`mpc` RMS" in c)
-    elm_col = next(i for i, c in enumerate(cols) if "`mpc+elm` RMS" in c)
-    med, p10, p90 = _bracket(rows[half.name][mpc_col])
-    assert p10 - 5e-4 <= got["mpc"]["rms_median_m"] <= p90 + 5e-4
-    med, p10, p90 = _bracket(rows[half.name][elm_col])
-    assert p10 - 0.5 <= got["mpc+elm"]["rms_reduction_median_pct"] <= p90 + 0.5
+
+def test_readme_headline_cells_hold_on_a_rerun():
+    """The README's headline cells (`readme_table.headline_cells`: the `mpc` RMS and the best
+    learned stack on both test DLCs, the first band row and the first lane-keeping row),
+    rerun with the shipped training runs, the table's settings and its 10 perturbations."""
+    cells = readme_table.headline_cells()
+    got = readme_table.rerun(cells)
+    for c in cells:
+        tol = RMS_TOL_M if c.controller == "mpc" else REDUCTION_TOL_PP
+        assert abs(got[(c.condition, c.controller)] - c.median) <= tol, (c, got[(c.condition, c.controller)])
