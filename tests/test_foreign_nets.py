@@ -36,7 +36,7 @@ CONTROLLERS = ("mpc", "mpc+elm", "pure-pursuit")
 #: outcomes of a run that drove its path: the full duration, or to the route's end
 DROVE = ("completed", "route_end")
 #: the one way pure pursuit fails on these nets: it cuts a corner or a lane-count jog
-PP_OFF_ROAD = "beyond the drivable lanes' edge"
+PP_OFF_ROAD = "beyond the drivable area"
 DENSE = '[traffic]\ncontext = "density"\ndensity_vphpl = 1500\nflow_speed_ratio = 0.9\n'
 
 

@@ -143,7 +143,7 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     wall_s = time.perf_counter() - wall0
     trace = session.trace() if session is not None else pd.DataFrame(columns=list(TRACE_COLUMNS))
     counters = session.counters if session is not None else {
-        "ego_collisions": 0, "teleports": 0, "sumo_collisions": 0}
+        "ego_collisions": 0, "teleports": 0, "sumo_collisions": 0, "sumo_unplaced_steps": 0}
     steps = max(len(trace), 1)
     metrics = {
         "status": outcome.status, "reason": outcome.reason, "scenario": scenario.name,

@@ -46,7 +46,7 @@ logger = logging.getLogger(__name__)
 
 # Lateral error beyond which the ego has lost the path for good.
 LOST_PATH_LAT_ERR_M = 5.0
-# How far the ego's footprint may reach beyond the drivable lanes (`predcomp.road.drivable`)
+# How far the ego's footprint may reach beyond the drivable area (`predcomp.road.drivable`)
 # before the run ends off road, m: none (a corner past the outer lane edge is off road).
 OFF_ROAD_OVERHANG_M = 0.0
 # Which limit sets the speed target (trace column speed_limited_by): the ego's cruise
@@ -377,15 +377,18 @@ class EgoDriver:
                                              f"(at t = {self.time_s:.2f} s)")
         if row["off_road_overhang_m"] > OFF_ROAD_OVERHANG_M:
             return row, Outcome("off_road", f"the ego's footprint reaches {row['off_road_overhang_m']:.2f} m "
-                                            f"beyond the drivable lanes' edge (net lane shapes and widths) "
-                                            f"at t = {self.time_s:.2f} s")
+                                            f"beyond the drivable area (the net's drivable lanes, junctions "
+                                            f"and connectors) at t = {self.time_s:.2f} s, "
+                                            f"{row['s_m']:.1f} m along its path on edge {row['ref_edge_id']!r} "
+                                            f"lane {row['ref_lane_index']} at ({row['x_m']:.1f}, {row['y_m']:.1f}), "
+                                            f"lateral error {row['lat_err_m']:.2f} m")
         if abs(ref.lateral_error_m) > LOST_PATH_LAT_ERR_M:
             return row, Outcome("lost_path", f"lateral error {ref.lateral_error_m:.1f} m exceeds "
                                              f"{LOST_PATH_LAT_ERR_M:g} m at t = {self.time_s:.2f} s")
         return row, None
 
     def _overhang_m(self, state: VehicleState, ref) -> float:
-        """How far the footprint reaches beyond the drivable lanes, m (NaN: span unknown)."""
+        """How far the footprint reaches beyond the drivable area, m (NaN: span unknown)."""
         course = self.course
         base = course.base_s(self.s_m)
         lane_heading = interp_at(base, course.lane_path.s_m, course.lane_path.heading_rad)

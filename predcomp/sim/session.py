@@ -20,7 +20,6 @@ from predcomp.errors import SumoError
 from predcomp.road.course import Course, lane_blend_offsets
 from predcomp.road.reference import OffsetSum
 from predcomp.road.road import is_junction_gap
-from predcomp.scalar import index_at
 from predcomp.scenario import Scenario
 from predcomp.sim.driver import EgoDriver, make_driver
 from predcomp.sim.interaction import ConflictTracker, Follower, footprint_lanes, nearby_contacts
@@ -45,6 +44,10 @@ STALL_QUEUE_GAP_M = 20.0
 # SUMO calls an ego pushed past its last lane's end off the road, not arrived: within
 # this slack of the course's end (beyond the bumper's reach of one step), m, that is `route_end`.
 ROUTE_END_SLACK_M = 2.0
+# SUMO finds no lane for the ego's front bumper in a junction gap (a net without internal
+# links); it may keep failing while the bumper is within this distance beyond either end
+# of the gap's connector, m, before SUMO's view counts as off the road.
+JUNCTION_GAP_MARGIN_M = 5.0
 # How far ahead (time at the ego's speed) a lane the planned path enters makes that
 # lane's vehicles count for car following, s.
 FOLLOW_LOOKAHEAD_S = 4.0
@@ -74,7 +77,9 @@ class EgoSession:
         # per row: SUMO's time of the observation and the ids of the vehicles directly behind
         self._row_times_s: list[float] = []
         self._behind_ids: list[frozenset[str]] = []
-        self.counters = {"ego_collisions": 0, "teleports": 0, "sumo_collisions": 0}
+        # sumo_unplaced_steps: steps SUMO had no lane for the ego in a junction gap (driven on)
+        self.counters = {"ego_collisions": 0, "teleports": 0, "sumo_collisions": 0, "sumo_unplaced_steps": 0}
+        self._gaps: tuple[object, np.ndarray] = (None, np.zeros((0, 2)))  # (lane path, gap intervals)
         self.ego_s = 0.0  # wall time in plant + controller + course, s
         self.push_s = 0.0  # wall time pushing the ego's pose into SUMO (moveToXY + setSpeed), s
         # (course, lane-end blends, manoeuvre + lane-change offsets) of the planned path
@@ -105,7 +110,9 @@ class EgoSession:
                 return Outcome("route_end", f"the ego reached the end of its route at "
                                             f"t = {driver.time_s:.2f} s")
             if not self._in_junction_gap():
-                return Outcome("off_road", f"SUMO has the ego off the road at t = {driver.time_s:.2f} s")
+                return Outcome("off_road", f"SUMO has the ego off the road at t = {driver.time_s:.2f} s, "
+                                           f"{self._place(row)}")
+            self.counters["sumo_unplaced_steps"] += 1
         stalled = self._stall(obs, row["vx_mps"])
         if stalled is not None:
             return stalled
@@ -123,13 +130,27 @@ class EgoSession:
 
     def _in_junction_gap(self) -> bool:
         """True while the front bumper (SUMO's position) is on a junction the net has no
-        internal lanes for: SUMO has no lane to map the ego to there (the driver's own
-        drivable-span check still applies)."""
+        internal lanes for, or within `JUNCTION_GAP_MARGIN_M` beyond either end of its
+        connector: SUMO has no lane to map the ego to there (the driver's own drivable-area
+        check still applies)."""
         driver = self.driver
-        bumper_s_m = driver.course.base_s(driver.s_m) + driver.cg_to_front_bumper_m
         lane_path = driver.course.lane_path
-        i = min(index_at(lane_path.s_m, bumper_s_m), len(lane_path.s_m) - 1)
-        return is_junction_gap(str(lane_path.edge_id[i]))
+        if self._gaps[0] is not lane_path:
+            edges = np.asarray([is_junction_gap(str(e)) for e in lane_path.edge_id])
+            # runs of gap samples: [first s, last s] of each
+            change = np.flatnonzero(np.diff(np.concatenate([[0], edges.astype(int), [0]])))
+            spans = np.column_stack([lane_path.s_m[change[0::2]], lane_path.s_m[change[1::2] - 1]]) \
+                if change.size else np.zeros((0, 2))
+            self._gaps = (lane_path, spans)
+        bumper_s_m = driver.course.base_s(driver.s_m) + driver.cg_to_front_bumper_m
+        spans = self._gaps[1]
+        return bool(np.any((spans[:, 0] - JUNCTION_GAP_MARGIN_M <= bumper_s_m)
+                           & (bumper_s_m <= spans[:, 1] + JUNCTION_GAP_MARGIN_M)))
+
+    def _place(self, row: dict) -> str:
+        """Where the ego is, for an outcome's reason: path station, edge and lane, position."""
+        return (f"{self.driver.s_m:.1f} m along its path on edge {row['ref_edge_id']!r} lane "
+                f"{row['ref_lane_index']} at ({row['x_m']:.1f}, {row['y_m']:.1f})")
 
     def _stall(self, obs, speed_mps: float) -> Outcome | None:
         """The `stalled` outcome once the ego has stood still too long outside a queue."""
