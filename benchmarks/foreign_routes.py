@@ -159,10 +159,7 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     model = load_model(args.model or shipped_model(args.out))
-    builders = {"defaults": fn.defaults, "no_internal": fn.no_internal, "forced_merge": fn.forced_merge,
-                "zigzag": fn.zigzag, "zigzag_junction": fn.zigzag_junction,
-                "bremen_motorway": fn.bremen_motorway, "bremen_onramp": fn.bremen_onramp,
-                "ramp_exit": fn.ramp_exit, "corridor_city": fn.corridor_city}
+    builders = fn.BUILDERS
     names = args.routes.split(",") if args.routes else list(builders)
     rows: list[dict] = []
     for name in names:

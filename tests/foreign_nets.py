@@ -112,6 +112,64 @@ def zigzag_junction(folder: Path) -> ForeignNet:
     return ForeignNet("zigzag_junction", net, ("ab", "bc"), 0, 15.0, start_pos_m=100.0)
 
 
+def lane_jog(folder: Path) -> ForeignNet:
+    """A lane-count change with a lateral jog, as OSM imports have: the edges are drawn on
+    the carriageway's centre line (``spreadType="center"``), 2 -> 3 -> 2 lanes, and the
+    3-lane edge's line lies 3.2 m left of the 2-lane edges' (the lanes' right edge jogs
+    1.6 m sideways), over zero-radius junctions (no junction area: SUMO's internal lane
+    steps sideways)."""
+    nodes = """<node id="a" x="0" y="0"/> <node id="b" x="250" y="0" radius="0"/>
+<node id="c" x="420" y="3.2" radius="0"/> <node id="d" x="700" y="3.2"/>"""
+    edges = """<edge id="ab" from="a" to="b" numLanes="2" speed="27" spreadType="center"/>
+<edge id="bc" from="b" to="c" numLanes="3" speed="27" spreadType="center" shape="250,3.2 420,3.2"/>
+<edge id="cd" from="c" to="d" numLanes="2" speed="27" spreadType="center"/>"""
+    net = _netconvert(folder, "lane_jog", nodes, edges)
+    return ForeignNet("lane_jog", net, ("ab", "bc", "cd"), 0, 25.0, start_pos_m=120.0)
+
+
+def kinked_junction(folder: Path) -> ForeignNet:
+    """Two edges whose shapes meet at 60 deg at a zero-radius junction (a 5 m internal lane
+    for the right lane): an OSM corner at city speed (14 m/s limit), two lanes each way
+    of the centre line."""
+    nodes = """<node id="a" x="0" y="0"/> <node id="b" x="200" y="0" radius="0"/> <node id="c" x="300" y="173.2"/>"""
+    edges = """<edge id="ab" from="a" to="b" numLanes="2" speed="14" spreadType="center"/>
+<edge id="bc" from="b" to="c" numLanes="2" speed="14" spreadType="center"/>"""
+    net = _netconvert(folder, "kinked_junction", nodes, edges)
+    return ForeignNet("kinked_junction", net, ("ab", "bc"), 0, 12.0, start_pos_m=120.0)
+
+
+def gaps_after_merge(folder: Path) -> ForeignNet:
+    """``--no-internal-links`` with two junction gaps: the ego's right lane ends (a forced
+    merge into the left lane over the edge) right before the first gap, 2 -> 1 lanes with
+    a bend; the second gap, 1 -> 2 lanes, follows a 9 deg kink."""
+    nodes = """<node id="a" x="0" y="0"/> <node id="b" x="160" y="0"/> <node id="c" x="270" y="20"/>
+<node id="d" x="500" y="20"/>"""
+    edges = """<edge id="ab" from="a" to="b" numLanes="2" speed="22"/>
+<edge id="bc" from="b" to="c" numLanes="1" speed="22"/>
+<edge id="cd" from="c" to="d" numLanes="2" speed="22"/>"""
+    net = _netconvert(folder, "gaps_after_merge", nodes, edges, options=("--no-internal-links",))
+    return ForeignNet("gaps_after_merge", net, ("ab", "bc", "cd"), 0, 18.0)
+
+
+#: the corners' distances off the arc, m (left > 0): OSM digitising
+_OSM_CORNER_OFFSETS_M = (0.0, 0.3, -0.4, 0.2, -0.3, 0.4, -0.2, 0.35, -0.4, 0.1, -0.3, 0.4, -0.1, 0.3, -0.35,
+                         0.2, -0.4, 0.0)
+
+
+def osm_corners(folder: Path) -> ForeignNet:
+    """A motorway bend drawn as OSM draws one: a corner every 25 m on a 600 m radius arc,
+    each up to 0.4 m off it, two lanes, 27 m/s (a 10 m-knot fit of it bends as a wave)."""
+    radius_m, pts = 600.0, ["0,0", "150,0"]
+    for i, off in enumerate(_OSM_CORNER_OFFSETS_M):
+        phi, r = 25.0 * (i + 1) / radius_m, radius_m - off
+        pts.append(f"{150 + r * math.sin(phi):.2f},{radius_m - r * math.cos(phi):.2f}")
+    end_x, end_y = pts[-1].split(",")
+    nodes = f'<node id="a" x="0" y="0"/> <node id="b" x="{end_x}" y="{end_y}"/>'
+    edges = f'<edge id="ab" from="a" to="b" numLanes="2" speed="27" shape="{" ".join(pts)}"/>'
+    net = _netconvert(folder, "osm_corners", nodes, edges)
+    return ForeignNet("osm_corners", net, ("ab",), 0, 25.0)
+
+
 def sumo_example(relative: str) -> Path:
     """A net of SUMO's own examples (``tools/game`` of the installed eclipse-sumo wheel),
     copied so tests never write next to it.
@@ -205,3 +263,11 @@ def takeover_files(folder: Path, fnet: ForeignNet, duration_s: float, flow_vph: 
     toml.write_text(f'road_type = "other"\nsumocfg = "{fnet.name}.sumocfg"\nduration_s = {duration_s}\n'
                     f'[ego]\ntake_over = "ego0"\nspeed_mps = {speed}\n')
     return toml
+
+
+#: every net of the corpus, by name (the tests and benchmarks/foreign_routes.py drive them all)
+BUILDERS = {"defaults": defaults, "no_internal": no_internal, "forced_merge": forced_merge,
+            "zigzag": zigzag, "zigzag_junction": zigzag_junction, "lane_jog": lane_jog,
+            "kinked_junction": kinked_junction, "gaps_after_merge": gaps_after_merge,
+            "osm_corners": osm_corners, "bremen_motorway": bremen_motorway, "bremen_onramp": bremen_onramp,
+            "ramp_exit": ramp_exit, "corridor_city": corridor_city}

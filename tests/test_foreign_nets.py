@@ -28,10 +28,7 @@ from predcomp.sim.cosim import run_scenario  # noqa: E402
 
 pytestmark = pytest.mark.sumo
 
-BUILDERS = {"defaults": fn.defaults, "no_internal": fn.no_internal, "forced_merge": fn.forced_merge,
-            "zigzag": fn.zigzag, "zigzag_junction": fn.zigzag_junction,
-            "bremen_motorway": fn.bremen_motorway, "bremen_onramp": fn.bremen_onramp,
-            "ramp_exit": fn.ramp_exit, "corridor_city": fn.corridor_city}
+BUILDERS = fn.BUILDERS
 CONTROLLERS = ("mpc", "mpc+elm", "pure-pursuit")
 #: outcomes of a run that drove its path: the full duration, or to the route's end
 DROVE = ("completed", "route_end")
@@ -178,7 +175,8 @@ def test_each_net_in_free_flow(corpus, elm_model, tmp_path, name):
     sc = load_scenario(fn.scenario_file(tmp_path, corpus[name], 15.0))
     metrics = drive_all(sc, elm_model)
     check_targets(metrics)
-    assert metrics["mpc"]["max_abs_lat_err_m"] < 0.11  # measured up to 0.102 (corridor_city's turn)
+    # measured up to 0.102 (corridor_city's turn); 0.132 at the 60 deg corner of kinked_junction
+    assert metrics["mpc"]["max_abs_lat_err_m"] < (0.15 if name == "kinked_junction" else 0.11)
     if metrics["pure-pursuit"]["status"] == "completed":
         assert metrics["mpc"]["max_abs_lat_err_m"] <= metrics["pure-pursuit"]["max_abs_lat_err_m"]
 
@@ -283,3 +281,108 @@ def test_validate_counts_the_slowdown_for_curves(tmp_path):
     fnet = fn.ForeignNet("curve", net, ("ab",), 0, 30.0)
     assert main(["validate", str(fn.scenario_file(tmp_path, fnet, 14.0))]) == 0
     assert main(["validate", str(fn.scenario_file(tmp_path, fnet, 30.0))]) == 2
+
+
+def test_lane_jog_taper_keeps_the_right_edge_off_the_path(corpus, monkeypatch):
+    # the right lanes' edge jogs 1.6 m left over a zero-radius junction (b) and back (c); the
+    # smoothed path takes the jog over about a window, so per edge the lanes' edge comes
+    # within 0.9 m of it (measured 0.86 m: a 1.8 m wide car centred on the path is over it);
+    # the taper (hull of both edges' lanes within 10 m of the joint) keeps 1.4 m
+    import predcomp.road.drivable as drivable
+
+    net = corpus["lane_jog"]
+    sumo_net = read_net(net.net_file)
+    path = lane_centre_path(sumo_net, list(net.route), 0)
+    span = drivable.drivable_span(path, sumo_net)
+    assert (span.right_m > -drivable.NO_LIMIT_M).all()
+    assert -span.right_m.max() > 1.4  # measured 1.43
+    monkeypatch.setattr(drivable, "TAPER_MAX_TURN_DEG", -1.0)  # no taper anywhere
+    assert -drivable.drivable_span(path, sumo_net).right_m.max() < 0.9
+
+
+def test_kinked_junction_area_is_bounded_by_its_outline(corpus):
+    # the 60 deg corner: no taper (a turn, not a jog), the junction bounded by its outline
+    # and internal lanes (before: no limit on junctions), both sides within the road's width
+    from predcomp.road.drivable import drivable_span
+
+    net = corpus["kinked_junction"]
+    sumo_net = read_net(net.net_file)
+    path = lane_centre_path(sumo_net, list(net.route), 0)
+    span = drivable_span(path, sumo_net)
+    at_b = np.array([str(e).startswith(":b") for e in path.edge_id])
+    assert at_b.any()
+    # two 3.2 m lanes: 6.4 m across; in the corner up to the outline's diagonal (measured 6.81 m)
+    width = span.left_m - span.right_m
+    assert (width[at_b] < 8.0).all() and (width > 6.3).all()
+
+
+def test_junction_gap_steps_without_a_sumo_lane_are_driven_and_counted(corpus, tmp_path, monkeypatch):
+    import predcomp.sim.session as session
+
+    sc = load_scenario(fn.scenario_file(tmp_path, corpus["gaps_after_merge"], 15.0))
+    result = run_scenario(sc, "mpc")
+    m, t = result.metrics, result.trace
+    assert m["status"] == "completed", m["reason"]
+    # SUMO had no lane for the ego at both gaps (measured 14 steps), the car on its path (3.6 cm)
+    unplaced = t["sumo_edge_id"].astype(str) == ""
+    assert m["sumo_unplaced_steps"] == int(unplaced.sum()) > 10
+    assert t.loc[unplaced, "lat_err_m"].abs().max() < 0.05
+    gaps = sorted({e for e in t.loc[unplaced, "ref_edge_id"].astype(str) if is_junction_gap(e)})
+    assert gaps == [":b#gap", ":c#gap"]
+    # without the margin beyond the connector SUMO's view ends the run (at the first gap,
+    # right after the merge), naming the place
+    monkeypatch.setattr(session, "JUNCTION_GAP_MARGIN_M", 0.0)
+    short = run_scenario(sc, "mpc").metrics
+    assert short["status"] == "off_road", short["reason"]
+    assert "SUMO has the ego off the road" in short["reason"] and "along its path on edge" in short["reason"]
+
+
+def test_leaving_a_foreign_road_still_ends_off_road_naming_the_place(corpus, tmp_path):
+    # a lane change to the right out of the rightmost lane (refused in a file, changed in
+    # memory) on the lane-jog net's first edge
+    import dataclasses
+
+    extra = '[reference]\nmaneuver = "lane_change"\nstart_s_m = 20.0\nlength_m = 60.0\ndirection = "left"\n'
+    sc = load_scenario(fn.scenario_file(tmp_path, corpus["lane_jog"], 10.0, extra))
+    sc = dataclasses.replace(sc, reference=dataclasses.replace(sc.reference, direction="right"))
+    result = run_scenario(sc, "mpc")
+    reason = result.metrics["reason"]
+    assert result.metrics["status"] == "off_road", reason
+    assert PP_OFF_ROAD in reason and "along its path on edge 'ab' lane 0" in reason
+    tr = result.trace
+    assert 0.0 < tr["off_road_overhang_m"].iloc[-1] < 0.5  # one step past the edge
+    assert (tr["off_road_overhang_m"].iloc[:-1] <= 0.0).all()
+
+
+def test_a_polyline_of_corners_becomes_a_curve(corpus, monkeypatch):
+    # corners every 25 m on a 600 m arc, 0.4 m off it: the curvature-bounded fit waves
+    # about the arc's 1/600 m; the dκ/ds bound (2 m/s³ at 27 m/s over the geometry's) smooths it
+    import predcomp.road.road as road
+
+    net = corpus["osm_corners"]
+    sumo_net = read_net(net.net_file)
+    path = lane_centre_path(sumo_net, list(net.route), 0)
+    monkeypatch.setattr(road, "CURVATURE_RATE_SLACK_1PM2", np.inf)  # no dκ/ds bound
+    wave = lane_centre_path(sumo_net, list(net.route), 0)
+    on_arc = (path.s_m > 200.0) & (path.s_m < 550.0)
+    k, k_wave = path.curvature_1pm[on_arc], wave.curvature_1pm[on_arc]
+    # measured: the wave spans -0.0022..0.0072 1/m, the bounded path -0.0003..0.0040
+    assert k_wave.min() < -0.0015 and k_wave.max() > 0.006
+    assert k.min() > -0.001 and k.max() < 0.005
+    # and its dκ/ds halves (measured 4.4e-4 against 9.2e-4 1/m²)
+    rate = np.abs(np.gradient(k, path.s_m[on_arc])).max()
+    assert rate < 0.6 * np.abs(np.gradient(k_wave, wave.s_m[on_arc])).max()
+
+
+def test_shipped_paths_need_no_curvature_rate_refit(monkeypatch):
+    # the dκ/ds bound flags no sample on any shipped route: their paths are bit for bit those
+    # without it
+    import predcomp.road.road as road
+    from test_road import ROUTES, net_path
+
+    paths = {r: lane_centre_path(read_net(net_path(r[0])), list(r[1]), r[2]) for r in ROUTES}
+    monkeypatch.setattr(road, "CURVATURE_RATE_SLACK_1PM2", np.inf)
+    for (name, route, lane), path in paths.items():
+        plain = lane_centre_path(read_net(net_path(name)), list(route), lane)
+        for field in ("s_m", "x_m", "y_m", "heading_rad", "curvature_1pm"):
+            assert np.array_equal(getattr(path, field), getattr(plain, field)), (name, route, lane, field)

@@ -560,6 +560,36 @@ def _fit_knots(u_end: float, spacing_m: float, k: int) -> np.ndarray:
     return np.concatenate([[0.0] * k, inner, [u_end] * k])
 
 
+def _windowed_mean_curvature(points: np.ndarray, window_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A 0.5 m grid of chord length (m) and the polyline's signed mean curvature (heading
+    change / ``window_m``) over the ``window_m`` stretch centred at each grid point, 1/m."""
+    seg = np.hypot(np.diff(points[:, 0]), np.diff(points[:, 1]))
+    keep = seg > 1e-9
+    u_pts = np.concatenate([[0.0], np.cumsum(seg)])
+    chord_heading = np.unwrap(np.arctan2(np.diff(points[:, 1]), np.diff(points[:, 0]))[keep])
+    # the polyline's heading as a function of chord length (linear between chord midpoints)
+    u_mid = 0.5 * (u_pts[1:] + u_pts[:-1])[keep]
+    grid = np.linspace(0.0, u_pts[-1], max(2, int(math.ceil(u_pts[-1] / 0.5)) + 1))
+    return grid, _window_difference(grid, np.interp(grid, u_mid, chord_heading), window_m)
+
+
+def _window_difference(grid: np.ndarray, values: np.ndarray, window_m: float) -> np.ndarray:
+    """(values half a window ahead - values half a window behind) / window, on ``grid``."""
+    half = 0.5 * window_m
+    lo = np.interp(np.clip(grid - half, 0.0, grid[-1]), grid, values)
+    hi = np.interp(np.clip(grid + half, 0.0, grid[-1]), grid, values)
+    return (hi - lo) / window_m
+
+
+def _running_max_at(grid: np.ndarray, values: np.ndarray, u: np.ndarray, window_m: float) -> np.ndarray:
+    """The largest of ``values`` (on ``grid``) within half a window of each ``u``."""
+    step = grid[1] - grid[0] if len(grid) > 1 else 1.0
+    r = max(1, int(round(0.5 * window_m / step)))
+    padded = np.pad(values, r, mode="edge")
+    running = np.lib.stride_tricks.sliding_window_view(padded, 2 * r + 1).max(axis=1)
+    return np.interp(u, grid, running)
+
+
 def geometry_curvature_bound_1pm(points: np.ndarray, u: np.ndarray, window_m: float) -> np.ndarray:
     """The curvature a polyline's geometry supports at chord lengths ``u``, 1/m: the
     largest mean curvature (heading change / ``window_m``) of any ``window_m`` stretch of
@@ -568,25 +598,21 @@ def geometry_curvature_bound_1pm(points: np.ndarray, u: np.ndarray, window_m: fl
     An arc of radius R gives 1/R; a kink, a lateral jog or a zig-zag spreads its net
     heading change over the window instead of concentrating it in a vertex.
     """
-    seg = np.hypot(np.diff(points[:, 0]), np.diff(points[:, 1]))
-    keep = seg > 1e-9
-    u_pts = np.concatenate([[0.0], np.cumsum(seg)])
-    chord_heading = np.unwrap(np.arctan2(np.diff(points[:, 1]), np.diff(points[:, 0]))[keep])
-    # the polyline's heading as a function of chord length (linear between chord midpoints)
-    u_mid = 0.5 * (u_pts[1:] + u_pts[:-1])[keep]
-    half = 0.5 * window_m
-    grid = np.linspace(0.0, u_pts[-1], max(2, int(math.ceil(u_pts[-1] / 0.5)) + 1))
-    heading = np.interp(grid, u_mid, chord_heading)
-    # mean curvature of the window centred at each grid point (heading change / window)
-    lo = np.interp(np.clip(grid - half, 0.0, u_pts[-1]), grid, heading)
-    hi = np.interp(np.clip(grid + half, 0.0, u_pts[-1]), grid, heading)
-    mean_k = np.abs(hi - lo) / window_m
-    # the largest of those within half a window
-    step = grid[1] - grid[0] if len(grid) > 1 else 1.0
-    r = max(1, int(round(half / step)))
-    padded = np.pad(mean_k, r, mode="edge")
-    running = np.lib.stride_tricks.sliding_window_view(padded, 2 * r + 1).max(axis=1)
-    return np.interp(u, grid, running)
+    grid, mean_k = _windowed_mean_curvature(points, window_m)
+    return _running_max_at(grid, np.abs(mean_k), u, window_m)
+
+
+def geometry_curvature_rate_bound_1pm2(points: np.ndarray, u: np.ndarray, window_m: float) -> np.ndarray:
+    """The rate of change of curvature along the path (dκ/ds) a polyline's geometry supports
+    at chord lengths ``u``, 1/m²: the largest change of the mean curvature over ``window_m``
+    (`geometry_curvature_bound_1pm`'s windows, one window apart) per ``window_m``, within
+    half a window of ``u``.
+
+    A clothoid from straight to radius R over L (> window) gives 1/(R L); an arc drawn as
+    corners (a vertex every window or less) gives about 0: its mean curvature is constant.
+    """
+    grid, mean_k = _windowed_mean_curvature(points, window_m)
+    return _running_max_at(grid, np.abs(_window_difference(grid, mean_k, window_m)), u, window_m)
 
 
 #: a fitted curvature may exceed the geometry's bound by this factor plus
@@ -594,6 +620,20 @@ def geometry_curvature_bound_1pm(points: np.ndarray, u: np.ndarray, window_m: fl
 #: rounding of a clothoid entry stays inside it on every shipped net)
 CURVATURE_BOUND_FACTOR = 1.5
 CURVATURE_BOUND_SLACK_1PM = 2e-3
+#: the fit's dκ/ds may exceed CURVATURE_BOUND_FACTOR x the geometry's
+#: (`geometry_curvature_rate_bound_1pm2`) by the rate at which lateral acceleration
+#: changes by this much per second at the route's speed limit v (dκ/ds = j / v³), m/s³:
+#: on the shipped nets the fit stays within 0.71 m/s³ of it, a polyline of OSM corners
+#: asks tens to hundreds; plus CURVATURE_RATE_SLACK_1PM2 (a least-squares fit's ripple
+#: along a straight before a sharp junction reaches 1.5e-4 1/m²)
+CURVATURE_RATE_SLACK_MPS3 = 2.0
+CURVATURE_RATE_SLACK_1PM2 = 2e-4
+#: the speed there: the route's limit, or below it what the course's speed profile allows
+#: at mu = 1 on the geometry's curvature (`predcomp.road.course`), m/s²
+CURVE_LAT_ACCEL_MPS2 = 0.5 * 9.81
+#: where dκ/ds is too high, a fit with knots this many windows apart is blended in (once:
+#: a second refit sharpened the zig-zag junction of the foreign-net corpus to R 19 m)
+RATE_KNOTS_PER_WINDOW = 1.0
 #: knot spacing of the stiffer fit, in windows
 COARSE_KNOTS_PER_WINDOW = 0.5
 
@@ -604,9 +644,32 @@ def _curvature(bx, by, u: np.ndarray) -> np.ndarray:
     return (x1 * y2 - y1 * x2) / np.hypot(x1, y1) ** 3
 
 
+def _curvature_rate(bx, by, u: np.ndarray) -> np.ndarray:
+    """dκ/ds of the parametric curve (bx(u), by(u)), 1/m²."""
+    x1, y1, x2, y2, x3, y3 = bx(u, 1), by(u, 1), bx(u, 2), by(u, 2), bx(u, 3), by(u, 3)
+    speed2 = x1 * x1 + y1 * y1
+    return ((x1 * y3 - y1 * x3) * speed2 - 3.0 * (x1 * y2 - y1 * x2) * (x1 * x2 + y1 * y2)) / speed2**3
+
+
+def _stiffer_fit(bx, by, u_fit: np.ndarray, x_fit: np.ndarray, y_fit: np.ndarray, knots: np.ndarray,
+                 over: np.ndarray, knots_per_window: float, window_m: float, k: int):
+    """The fit (bx, by) with, around the chord lengths ``over`` (m), a fit of the points
+    (x_fit, y_fit) with knots ``knots_per_window`` windows apart blended in and out over
+    half a window (minimum jerk), fitted again with ``knots``."""
+    coarse = _fit_knots(float(u_fit[-1]), knots_per_window * window_m, k)
+    cx = make_lsq_spline(u_fit, x_fit, coarse, k=k)
+    cy = make_lsq_spline(u_fit, y_fit, coarse, k=k)
+    d = np.abs(u_fit[:, None] - over[None, ::max(1, over.size // 200)]).min(axis=1)
+    tau = np.clip(1.0 - (d - 0.5 * window_m) / (0.5 * window_m), 0.0, 1.0)
+    w = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+    x_new = (1.0 - w) * bx(u_fit) + w * cx(u_fit)
+    y_new = (1.0 - w) * by(u_fit) + w * cy(u_fit)
+    return make_lsq_spline(u_fit, x_new, knots, k=k), make_lsq_spline(u_fit, y_new, knots, k=k)
+
+
 def smooth_polyline(
     points: np.ndarray, ds_m: float = 0.5, knot_spacing_m: float = 10.0, degree: int = 5,
-    window_m: float | None = None,
+    window_m: float | None = None, speed_mps: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Least-squares B-spline fit of a polyline, sampled in arc length.
 
@@ -615,6 +678,14 @@ def smooth_polyline(
     uniform knots every ~`knot_spacing_m` (the lane shapes are polylines with
     1 mm rounded vertices; their vertex-to-vertex curvature is noise), which removes the vertex/rounding
     noise of netconvert shapes while following curvature changes on a few metres.
+
+    With ``window_m`` (m), where the fit bends more than `geometry_curvature_bound_1pm`
+    supports (times `CURVATURE_BOUND_FACTOR`, plus `CURVATURE_BOUND_SLACK_1PM`) a stiffer
+    fit is blended in; with ``speed_mps`` too (the route's speed limit, m/s), then also
+    where its dκ/ds exceeds `geometry_curvature_rate_bound_1pm2` times that factor plus
+    `CURVATURE_RATE_SLACK_MPS3` / v³ + `CURVATURE_RATE_SLACK_1PM2` (v: ``speed_mps``, or less where the geometry's
+    curvature asks the course to slow down, `CURVE_LAT_ACCEL_MPS2`): a polyline of corners
+    becomes a curve a road could have (a clothoid-like change of curvature), not a wave.
 
     Returns
     -------
@@ -639,25 +710,24 @@ def smooth_polyline(
     bx = make_lsq_spline(u_fit, x_fit, knots, k=k)
     by = make_lsq_spline(u_fit, y_fit, knots, k=k)
     if window_m is not None and u_end > 2.0 * window_m:
-        curvature = _curvature(bx, by, u)
         bound = geometry_curvature_bound_1pm(points, u, window_m)
-        over = u[np.abs(curvature) > CURVATURE_BOUND_FACTOR * bound + CURVATURE_BOUND_SLACK_1PM]
+        over = u[np.abs(_curvature(bx, by, u)) > CURVATURE_BOUND_FACTOR * bound + CURVATURE_BOUND_SLACK_1PM]
         if over.size:
-            # where the fit bends more than the geometry supports (a kink, a jog, a
-            # zig-zag), follow a fit with knots a window apart instead, blended in and
-            # out over half a window (minimum jerk), and fit the blend again
-            coarse = _fit_knots(u_end, COARSE_KNOTS_PER_WINDOW * window_m, k)
-            cx = make_lsq_spline(u_fit, x_fit, coarse, k=k)
-            cy = make_lsq_spline(u_fit, y_fit, coarse, k=k)
-            d = np.abs(u_fit[:, None] - over[None, ::max(1, over.size // 200)]).min(axis=1)
-            tau = np.clip(1.0 - (d - 0.5 * window_m) / (0.5 * window_m), 0.0, 1.0)
-            w = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
-            x_fit = (1.0 - w) * bx(u_fit) + w * cx(u_fit)
-            y_fit = (1.0 - w) * by(u_fit) + w * cy(u_fit)
-            bx = make_lsq_spline(u_fit, x_fit, knots, k=k)
-            by = make_lsq_spline(u_fit, y_fit, knots, k=k)
+            # where the fit bends more than the geometry supports (a kink, a jog, a zig-zag)
+            bx, by = _stiffer_fit(bx, by, u_fit, x_fit, y_fit, knots, over, COARSE_KNOTS_PER_WINDOW, window_m, k)
             logger.debug("path bends more than its geometry over %d m windows at u = %.0f..%.0f m: "
                          "a stiffer fit there", round(window_m), over.min(), over.max())
+        if speed_mps is not None:
+            # where it changes its curvature faster than the geometry (a polyline of corners:
+            # a wave), at the speed the course can drive there
+            v = np.minimum(speed_mps, np.sqrt(CURVE_LAT_ACCEL_MPS2 / np.maximum(bound, 1e-9)))
+            rate_bound = (CURVATURE_BOUND_FACTOR * geometry_curvature_rate_bound_1pm2(points, u, window_m)
+                          + CURVATURE_RATE_SLACK_MPS3 / v**3 + CURVATURE_RATE_SLACK_1PM2)
+            over = u[np.abs(_curvature_rate(bx, by, u)) > rate_bound]
+            if over.size:
+                bx, by = _stiffer_fit(bx, by, u_fit, x_fit, y_fit, knots, over, RATE_KNOTS_PER_WINDOW, window_m, k)
+                logger.debug("path changes its curvature faster than its geometry at u = %.0f..%.0f m: "
+                             "a stiffer fit there", over.min(), over.max())
     x1, y1 = bx(u, 1), by(u, 1)
     speed = np.hypot(x1, y1)
     curvature = _curvature(bx, by, u)
@@ -703,8 +773,10 @@ def lane_centre_path(
         The path bends no more than the lane shapes do over a window this many seconds
         long at the route's highest speed limit (at least `MIN_CURVATURE_WINDOW_M`): where
         the fit's curvature exceeds `geometry_curvature_bound_1pm` (a junction kink, a
-        zig-zag of a junction lane, a lateral jog where the lane count changes), the fit
-        is made stiffer there (`smooth_polyline`); None fits as before, everywhere alike.
+        zig-zag of a junction lane, a lateral jog where the lane count changes), and where
+        its dκ/ds exceeds what the geometry supports at the route's speed (a polyline of
+        corners), the fit is made stiffer there (`smooth_polyline`); None fits as before,
+        everywhere alike.
     lane_end_blend
         Where a followed lane ends before the next route edge (acceleration or
         exit-only lane), the path moves into the nearest continuing lane between
@@ -725,12 +797,12 @@ def lane_centre_path(
     pts, owner = _concat_pieces(pieces)
     if len(pts) < 2:
         raise UsageError(f"route {list(route_edges)} has a degenerate lane shape")
-    window_m = None
+    window_m = v_max = None
     if curvature_window_s is not None:
         v_max = max(float(net.getLane(p.lane_id).getSpeed()) for p in pieces if not is_junction_gap(p.lane_id))
         window_m = max(MIN_CURVATURE_WINDOW_M, curvature_window_s * v_max)
     u, s, x, y, heading, curvature = smooth_polyline(pts, ds_m=ds_m, knot_spacing_m=knot_spacing_m,
-                                                     window_m=window_m)
+                                                     window_m=window_m, speed_mps=v_max if window_m else None)
     seg = np.hypot(np.diff(pts[:, 0]), np.diff(pts[:, 1]))
     u_pts = np.concatenate([[0.0], np.cumsum(seg)])
     # piece of each output sample: the piece owning the polyline segment it lies on
