@@ -85,3 +85,42 @@ def test_overhang_equals_its_numpy_formulation_bit_for_bit():
                 rng.uniform(2.0, 4.0), rng.uniform(0.8, 2.0), rng.uniform(1.5, 2.5))
         assert footprint_overhang_m(span, *args) == _overhang_numpy(span, *args)
     assert math.isnan(footprint_overhang_m(span, 50.0, math.nan, 0.0, 3.0, 1.5, 2.0))
+
+
+def test_ray_spans_join_abutting_pieces_and_stop_at_a_gap():
+    import shapely
+
+    from predcomp.road.drivable import MERGE_GAP_M, NO_LIMIT_M, ray_spans
+
+    # along +x: a lane strip y in [-1.6, 1.6], a second one abutting it up to 4.8, and a
+    # third beyond a 0.2 m verge (not joined); points at x = 5 (inside) and x = 50 (outside)
+    strips = [shapely.box(0.0, -1.6, 20.0, 1.6), shapely.box(0.0, 1.6, 20.0, 4.8), shapely.box(0.0, 5.0, 20.0, 8.0)]
+    right, left = ray_spans(np.array([5.0, 50.0]), np.array([0.0, 0.0]), np.zeros(2), strips)
+    assert right[0] == pytest.approx(-1.6) and left[0] == pytest.approx(4.8)
+    assert right[1] == -NO_LIMIT_M and left[1] == NO_LIMIT_M
+    # a gap narrower than the merge tolerance is joined
+    strips[2] = shapely.box(0.0, 4.8 + 0.5 * MERGE_GAP_M, 20.0, 8.0)
+    _, left = ray_spans(np.array([5.0]), np.array([0.0]), np.zeros(1), strips)
+    assert left[0] == pytest.approx(8.0)
+
+
+def test_ray_spans_through_vertices_and_on_edges():
+    import shapely
+
+    from predcomp.road.drivable import NO_LIMIT_M, ray_spans
+
+    # a diamond with vertices on the ray (x = 0 through the top and bottom vertices), a
+    # square whose edge lies on the ray's line, both holding the point: their extents
+    diamond = shapely.Polygon([(0, -2), (2, 0), (0, 2), (-2, 0)])
+    right, left = ray_spans(np.array([0.0]), np.array([0.0]), np.zeros(1), [diamond])
+    assert right[0] == pytest.approx(-2.0) and left[0] == pytest.approx(2.0)
+    square = shapely.box(0.0, -1.0, 3.0, 1.0)  # its left edge on x = 0
+    right, left = ray_spans(np.array([0.0, 1.0]), np.array([0.0, 0.0]), np.zeros(2), [square])
+    assert right[1] == pytest.approx(-1.0) and left[1] == pytest.approx(1.0)
+    # a ray along the polygon's edge crosses none of it: nothing holds the point (which is
+    # why lane strips reach END_OVERLAP_M past their lane's ends, and the path's end
+    # samples are looked at END_NUDGE_M inside)
+    assert right[0] == -NO_LIMIT_M
+    # heading +y: the ray runs along x, right of the path is +x
+    right, left = ray_spans(np.array([1.0]), np.array([0.0]), np.array([math.pi / 2]), [square])
+    assert right[0] == pytest.approx(-2.0) and left[0] == pytest.approx(1.0)

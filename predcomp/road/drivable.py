@@ -37,7 +37,7 @@ import numpy as np
 import shapely
 import shapely.ops
 
-from predcomp.road.road import TRAFFIC_VCLASSES, ReferencePath, is_junction_gap
+from predcomp.road.road import TRAFFIC_VCLASSES, ReferencePath
 from predcomp.scalar import index_at, interp_at
 
 logger = logging.getLogger(__name__)
@@ -60,7 +60,7 @@ TAPER_MAX_TURN_DEG = 30.0
 #: ... over this length of each edge from the joint, m.
 TAPER_M = 10.0
 #: Lane polygons are cut into pieces about this long (fewer ray-polygon pairs to cut), m.
-PIECE_M = 25.0
+PIECE_M = 10.0
 
 
 @dataclass(frozen=True)

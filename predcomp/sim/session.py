@@ -111,7 +111,8 @@ class EgoSession:
                                             f"t = {driver.time_s:.2f} s")
             if not self._in_junction_gap():
                 return Outcome("off_road", f"SUMO has the ego off the road at t = {driver.time_s:.2f} s, "
-                                           f"{self._place(row)}")
+                                           f"{self._place(row)}, footprint overhang "
+                                           f"{row['off_road_overhang_m']:+.2f} m")
             self.counters["sumo_unplaced_steps"] += 1
         stalled = self._stall(obs, row["vx_mps"])
         if stalled is not None:
