@@ -68,7 +68,7 @@ def drive_all(sc, model: Path) -> dict[str, dict]:
 
 
 def check_targets(metrics: dict[str, dict], expect: str = "completed") -> None:
-    """Issue 16's targets on one net: the MPC drives it (``expect``: completed, or
+    """The corpus targets on one net: the MPC drives it (``expect``: completed, or
     route_end where the route ends within the run), mpc+elm too, and pure pursuit either
     drives it as well or leaves the lane with the outcome naming where."""
     mpc, elm, pp = metrics["mpc"], metrics["mpc+elm"], metrics["pure-pursuit"]
@@ -76,8 +76,9 @@ def check_targets(metrics: dict[str, dict], expect: str = "completed") -> None:
     assert elm["status"] == expect, elm["reason"]
     if pp["status"] in DROVE:  # the MPC never loses a path that pure pursuit drives
         assert pp["status"] == expect, pp["reason"]
-    else:
+    else:  # the footprint measured outside the drivable area, the place and overhang named
         assert pp["status"] == "off_road" and PP_OFF_ROAD in pp["reason"], pp["reason"]
+        assert "m along its path on edge" in pp["reason"] and pp["max_off_road_overhang_m"] > 0.0
 
 
 def test_geometry_bound_of_an_arc_is_its_curvature():

@@ -378,10 +378,7 @@ class EgoDriver:
         if row["off_road_overhang_m"] > OFF_ROAD_OVERHANG_M:
             return row, Outcome("off_road", f"the ego's footprint reaches {row['off_road_overhang_m']:.2f} m "
                                             f"beyond the drivable area (the net's drivable lanes, junctions "
-                                            f"and connectors) at t = {self.time_s:.2f} s, "
-                                            f"{row['s_m']:.1f} m along its path on edge {row['ref_edge_id']!r} "
-                                            f"lane {row['ref_lane_index']} at ({row['x_m']:.1f}, {row['y_m']:.1f}), "
-                                            f"lateral error {row['lat_err_m']:.2f} m")
+                                            f"and connectors) at t = {self.time_s:.2f} s, {where(row)}")
         if abs(ref.lateral_error_m) > LOST_PATH_LAT_ERR_M:
             return row, Outcome("lost_path", f"lateral error {ref.lateral_error_m:.1f} m exceeds "
                                              f"{LOST_PATH_LAT_ERR_M:g} m at t = {self.time_s:.2f} s")
@@ -419,6 +416,13 @@ class EgoDriver:
             return _state_of(r.state) if r.ok else None
 
         return StepContext(step_inputs(current, self._prev_row), true_next)
+
+
+def where(row: dict) -> str:
+    """Where a trace row has the ego, for an outcome's reason: its station along the path,
+    the reference's edge and lane, its position and lateral error."""
+    return (f"{row['s_m']:.1f} m along its path on edge {row['ref_edge_id']!r} lane {row['ref_lane_index']} "
+            f"at ({row['x_m']:.1f}, {row['y_m']:.1f}), lateral error {row['lat_err_m']:.2f} m")
 
 
 def course_for(scenario: Scenario, vehicle: VehicleParams, route: tuple[str, ...] | None = None,

@@ -21,7 +21,7 @@ from predcomp.road.course import Course, lane_blend_offsets
 from predcomp.road.reference import OffsetSum
 from predcomp.road.road import is_junction_gap
 from predcomp.scenario import Scenario
-from predcomp.sim.driver import EgoDriver, make_driver
+from predcomp.sim.driver import EgoDriver, make_driver, where
 from predcomp.sim.interaction import ConflictTracker, Follower, footprint_lanes, nearby_contacts
 from predcomp.sim.records import TRACE_COLUMNS, Outcome
 from predcomp.sim.tactics import (
@@ -111,7 +111,7 @@ class EgoSession:
                                             f"t = {driver.time_s:.2f} s")
             if not self._in_junction_gap():
                 return Outcome("off_road", f"SUMO has the ego off the road at t = {driver.time_s:.2f} s, "
-                                           f"{self._place(row)}, footprint overhang "
+                                           f"{where(row)}, footprint overhang "
                                            f"{row['off_road_overhang_m']:+.2f} m")
             self.counters["sumo_unplaced_steps"] += 1
         stalled = self._stall(obs, row["vx_mps"])
@@ -147,11 +147,6 @@ class EgoSession:
         spans = self._gaps[1]
         return bool(np.any((spans[:, 0] - JUNCTION_GAP_MARGIN_M <= bumper_s_m)
                            & (bumper_s_m <= spans[:, 1] + JUNCTION_GAP_MARGIN_M)))
-
-    def _place(self, row: dict) -> str:
-        """Where the ego is, for an outcome's reason: path station, edge and lane, position."""
-        return (f"{self.driver.s_m:.1f} m along its path on edge {row['ref_edge_id']!r} lane "
-                f"{row['ref_lane_index']} at ({row['x_m']:.1f}, {row['y_m']:.1f})")
 
     def _stall(self, obs, speed_mps: float) -> Outcome | None:
         """The `stalled` outcome once the ego has stood still too long outside a queue."""
