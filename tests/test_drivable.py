@@ -124,3 +124,43 @@ def test_ray_spans_through_vertices_and_on_edges():
     # heading +y: the ray runs along x, right of the path is +x
     right, left = ray_spans(np.array([1.0]), np.array([0.0]), np.array([math.pi / 2]), [square])
     assert right[0] == pytest.approx(-2.0) and left[0] == pytest.approx(1.0)
+
+
+def test_ray_spans_match_shapely_on_random_rotated_strips():
+    # the crossing-number cut against GEOS's own line-polygon intersection of the union:
+    # random rotated strips (mitred lane pieces, a junction-like polygon) around a point
+    import shapely
+
+    from predcomp.road.drivable import MERGE_GAP_M, NO_LIMIT_M, RAY_HALF_LENGTH_M, ray_spans
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        polys = []
+        for _ in range(rng.integers(1, 5)):
+            cx, cy = rng.uniform(-4.0, 4.0, 2)
+            line = shapely.linestrings(np.column_stack([cx + np.cumsum(rng.uniform(1.0, 6.0, 4)) - 10.0,
+                                                        cy + rng.uniform(-1.5, 1.5, 4)]))
+            polys.append(shapely.buffer(line, rng.uniform(0.8, 2.0), cap_style="flat", join_style="mitre"))
+        heading = rng.uniform(-np.pi, np.pi)
+        right, left = ray_spans(np.zeros(1), np.zeros(1), np.array([heading]), polys)
+        nx, ny = -math.sin(heading), math.cos(heading)
+        h = RAY_HALF_LENGTH_M
+        ray = shapely.linestrings([[-h * nx, -h * ny], [h * nx, h * ny]])
+        pieces = []
+        for part in shapely.get_parts(shapely.intersection(ray, shapely.union_all(polys))):
+            t = shapely.get_coordinates(part) @ np.array([nx, ny])
+            if t.size:
+                pieces.append((t.min(), t.max()))
+        held = None
+        for lo, hi in sorted(pieces):
+            if held is not None and lo <= held[1] + MERGE_GAP_M:
+                held = (held[0], max(held[1], hi))
+            elif held is not None and held[0] - MERGE_GAP_M <= 0.0 <= held[1] + MERGE_GAP_M:
+                break
+            else:
+                held = (lo, hi)
+        if held is None or not held[0] - MERGE_GAP_M <= 0.0 <= held[1] + MERGE_GAP_M:
+            assert right[0] == -NO_LIMIT_M and left[0] == NO_LIMIT_M
+        else:
+            assert right[0] == pytest.approx(min(held[0], 0.0), abs=1e-6)
+            assert left[0] == pytest.approx(max(held[1], 0.0), abs=1e-6)

@@ -285,6 +285,8 @@ def ray_spans(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray, polys: 
     even = np.flatnonzero((rank % 2 == 0)[:-1] & (pair[1:] == pair[:-1]))
     owner = ray_i[pair[even]]
     lo, hi = np.clip(t[even], -h, h), np.clip(t[even + 1], -h, h)
+    if owner.size == 0:
+        return right, left
     order = np.lexsort((lo, owner))
     owner, lo, hi = owner[order], lo[order], hi[order]
     bounds = np.flatnonzero(np.diff(owner)) + 1
