@@ -164,3 +164,11 @@ def test_ray_spans_match_shapely_on_random_rotated_strips():
         else:
             assert right[0] == pytest.approx(min(held[0], 0.0), abs=1e-6)
             assert left[0] == pytest.approx(max(held[1], 0.0), abs=1e-6)
+
+
+def test_span_is_built_once_per_net_and_path():
+    net = read_net(NET)
+    first = drivable_span(lane_centre_path(net, ["approach", "main", "exit"], 1), net)
+    again = drivable_span(lane_centre_path(net, ["approach", "main", "exit"], 1), net)
+    assert again is first and not first.right_m.flags.writeable
+    assert drivable_span(lane_centre_path(net, ["approach", "main", "exit"], 0), net) is not first

@@ -298,7 +298,9 @@ def test_lane_jog_taper_keeps_the_right_edge_off_the_path(corpus, monkeypatch):
     assert (span.right_m > -drivable.NO_LIMIT_M).all()
     assert -span.right_m.max() > 1.4  # measured 1.43
     monkeypatch.setattr(drivable, "TAPER_MAX_TURN_DEG", -1.0)  # no taper anywhere
-    assert -drivable.drivable_span(path, sumo_net).right_m.max() < 0.9
+    lanes_only = drivable.drivable_polygons(sumo_net, list(net.route))
+    right, _ = drivable.ray_spans(path.x_m[1:-1], path.y_m[1:-1], path.heading_rad[1:-1], lanes_only)
+    assert -right.max() < 0.9
 
 
 def test_kinked_junction_area_is_bounded_by_its_outline(corpus):

@@ -28,6 +28,7 @@ check), which a lateral error above `predcomp.sim.driver.LOST_PATH_LAT_ERR_M` st
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 from collections.abc import Iterable
@@ -61,6 +62,11 @@ TAPER_MAX_TURN_DEG = 30.0
 TAPER_M = 10.0
 #: Lane polygons are cut into pieces about this long (fewer ray-polygon pairs to cut), m.
 PIECE_M = 10.0
+
+
+#: Spans of the most recent (net, path) pairs: a batch drives one route many times.
+SPAN_CACHE_SIZE = 8
+_SPANS: dict = {}
 
 
 @dataclass(frozen=True)
@@ -207,7 +213,8 @@ def drivable_polygons(net, route_edges: Iterable[str]) -> list:
 
 def drivable_span(lane_path: ReferencePath, net) -> DrivableSpan:
     """The drivable span along ``lane_path`` from a ``sumolib.net.Net`` (`drivable_polygons`
-    around the path's normal edges, cut along the path's normals).
+    around the path's normal edges, cut along the path's normals); the last
+    `SPAN_CACHE_SIZE` are kept (read-only) for the next run on the same net and path.
 
     Raises
     ------
@@ -216,6 +223,11 @@ def drivable_span(lane_path: ReferencePath, net) -> DrivableSpan:
     """
     route = [str(e) for e in dict.fromkeys(np.asarray(lane_path.edge_id).tolist())
              if not str(e).startswith(":")]
+    digest = hashlib.sha1(b"".join(np.ascontiguousarray(a, dtype=float).tobytes() for a in (
+        lane_path.s_m, lane_path.x_m, lane_path.y_m, lane_path.heading_rad, lane_path.curvature_1pm)))
+    key = (net, tuple(route), digest.hexdigest())
+    if key in _SPANS:
+        return _SPANS[key]
     polys = drivable_polygons(net, route)
     x, y = np.array(lane_path.x_m, float), np.array(lane_path.y_m, float)
     heading = np.asarray(lane_path.heading_rad, float)
@@ -228,7 +240,13 @@ def drivable_span(lane_path: ReferencePath, net) -> DrivableSpan:
         gaps = sorted({str(e) for e in np.asarray(lane_path.edge_id)[missing]})
         logger.warning("no drivable polygon holds the path at %d of %d samples (edges %s): no off-road "
                        "check there", int(missing.sum()), len(missing), ", ".join(gaps[:5]))
-    return DrivableSpan(np.asarray(lane_path.s_m, float), right, left, np.asarray(lane_path.curvature_1pm, float))
+    span = DrivableSpan(*(np.array(a, dtype=float) for a in (lane_path.s_m, right, left, lane_path.curvature_1pm)))
+    for a in (span.s_m, span.right_m, span.left_m, span.curvature_1pm):
+        a.setflags(write=False)  # shared by the runs on the same path
+    while len(_SPANS) >= SPAN_CACHE_SIZE:
+        _SPANS.pop(next(iter(_SPANS)))
+    _SPANS[key] = span
+    return span
 
 
 def ray_spans(x_m: np.ndarray, y_m: np.ndarray, heading_rad: np.ndarray, polys: list
