@@ -46,7 +46,7 @@ logger = logging.getLogger(__name__)
 
 # Lateral error beyond which the ego has lost the path for good.
 LOST_PATH_LAT_ERR_M = 5.0
-# How far the ego's footprint may reach beyond the drivable lanes (`predcomp.road.drivable`)
+# How far the ego's footprint may reach beyond the drivable area (`predcomp.road.drivable`)
 # before the run ends off road, m: none (a corner past the outer lane edge is off road).
 OFF_ROAD_OVERHANG_M = 0.0
 # Which limit sets the speed target (trace column speed_limited_by): the ego's cruise
@@ -377,15 +377,15 @@ class EgoDriver:
                                              f"(at t = {self.time_s:.2f} s)")
         if row["off_road_overhang_m"] > OFF_ROAD_OVERHANG_M:
             return row, Outcome("off_road", f"the ego's footprint reaches {row['off_road_overhang_m']:.2f} m "
-                                            f"beyond the drivable lanes' edge (net lane shapes and widths) "
-                                            f"at t = {self.time_s:.2f} s")
+                                            f"beyond the drivable area (the net's drivable lanes, junctions "
+                                            f"and connectors) at t = {self.time_s:.2f} s, {where(row)}")
         if abs(ref.lateral_error_m) > LOST_PATH_LAT_ERR_M:
             return row, Outcome("lost_path", f"lateral error {ref.lateral_error_m:.1f} m exceeds "
                                              f"{LOST_PATH_LAT_ERR_M:g} m at t = {self.time_s:.2f} s")
         return row, None
 
     def _overhang_m(self, state: VehicleState, ref) -> float:
-        """How far the footprint reaches beyond the drivable lanes, m (NaN: span unknown)."""
+        """How far the footprint reaches beyond the drivable area, m (NaN: span unknown)."""
         course = self.course
         base = course.base_s(self.s_m)
         lane_heading = interp_at(base, course.lane_path.s_m, course.lane_path.heading_rad)
@@ -416,6 +416,13 @@ class EgoDriver:
             return _state_of(r.state) if r.ok else None
 
         return StepContext(step_inputs(current, self._prev_row), true_next)
+
+
+def where(row: dict) -> str:
+    """Where a trace row has the ego, for an outcome's reason: its station along the path,
+    the reference's edge and lane, its position and lateral error."""
+    return (f"{row['s_m']:.1f} m along its path on edge {row['ref_edge_id']!r} lane {row['ref_lane_index']} "
+            f"at ({row['x_m']:.1f}, {row['y_m']:.1f}), lateral error {row['lat_err_m']:.2f} m")
 
 
 def course_for(scenario: Scenario, vehicle: VehicleParams, route: tuple[str, ...] | None = None,
