@@ -44,6 +44,10 @@ PUBLIC = {
     # control
     "MpcConfig": "predcomp.control.mpc",
     "PathTrackingMpc": "predcomp.control.mpc",
+    "SteeringController": "predcomp.control.external",
+    "SteeringCommand": "predcomp.control.external",
+    "ControllerSetup": "predcomp.control.external",
+    "Estimator": "predcomp.control.external",
     # learning
     "ElmRegressor": "predcomp.learning.elm",
     "EstimatorModel": "predcomp.learning.estimators",

@@ -171,20 +171,22 @@ def _times(factor: float) -> str:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.control.controllers import COMPENSATED, CONTROLLERS
-    from predcomp.errors import ScenarioError, UsageError
-    from predcomp.experiments.results import write_run
+    from predcomp.control.controller_spec import check_controller_names
+    from predcomp.control.controllers import COMPENSATED
+    from predcomp.errors import ScenarioError
+    from predcomp.experiments.results import check_run_out, run_folder_name, write_run
     from predcomp.scenario import load_scenarios
     from predcomp.sim.cosim import run_scenario
+    from predcomp.sim.driver import make_controller_stack
     from predcomp.sim.records import COMPLETED
-    from predcomp.tomlcheck import did_you_mean
 
     scenarios = load_scenarios(args.scenarios)
     controllers = args.controller or ["mpc"]
-    for name in controllers:
-        if name not in CONTROLLERS:
-            raise UsageError(f"--controller: unknown '{name}'{did_you_mean(name, CONTROLLERS)}; "
-                             f"choose from {', '.join(CONTROLLERS)}")
+    check_controller_names(controllers)
+    for name in controllers:  # a user's controller imports and builds before anything runs
+        if ":" in name:
+            make_controller_stack(scenarios[0], name)
+    check_run_out(Path(args.out), args.overwrite)
     from predcomp.learning.estimators import load_estimators
 
     estimators = load_estimators(args.model) if args.model else None
@@ -205,7 +207,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         for name in controllers:
             result = run_scenario(sc, name, seed=args.seed, gui=args.gui, backend=args.backend,
                                   estimators=estimators)
-            run_dir = out if single else out / f"{sc.name}__{name}"
+            run_dir = out if single else out / run_folder_name(sc.name, result.metrics["controller"])
             write_run(run_dir, result.trace, result.metrics)
             print(_summary_line(result.metrics))
             if result.outcome.status != COMPLETED:
@@ -453,7 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario .toml files or folders")
     p.add_argument("--controller", action="append", metavar="NAME",
                    help="controller stack (repeatable; default mpc): mpc, mpc-ideal, pure-pursuit, stanley, "
-                        "mpc+elm, mpc+bp, mpc+linear, mpc+elm-model, mpc+linear-model, mpc+oracle, mpc+oracle-model")
+                        "mpc+elm, mpc+bp, mpc+linear, mpc+elm-model, mpc+linear-model, mpc+oracle, mpc+oracle-model, "
+                        "or your own: module:factory or file.py:factory, optionally with (keyword=value, ...)")
     p.add_argument("--model", action="append", metavar="FILE",
                    help="estimator model file from `predcomp train` (repeatable, one per kind; "
                         "default: the scenario's [estimator] model_file)")
@@ -465,6 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SUMO backend (default libsumo; traci with --gui)")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when a run ends early (collision, off road, divergence, ...)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out folder that holds other files (default: refuse, unless it is "
+                        "empty or an earlier `predcomp run` result)")
     p.set_defaults(handler=_cmd_run)
 
     p = sub.add_parser("batch", help="run scenario x context x controller x seed (and sweeps), "
@@ -482,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (rerun to resume)")
     p.add_argument("--controllers", action="append", metavar="A,B",
                    help="controller stacks (comma-separated, repeatable; default: mpc, mpc+elm or "
-                        "mpc-ideal, pure-pursuit, stanley)")
+                        "mpc-ideal, pure-pursuit, stanley); your own as module:factory(keyword=value, ...)")
     p.add_argument("--contexts", action="append", metavar="A,B",
                    help="traffic contexts (comma-separated, repeatable, compose with '+'; default: "
                         "free, light, dense, lead_brake, cut_in, overtake, merge; 'scenario' = the "

@@ -327,8 +327,9 @@ class CompensatedStack:
         if self.estimator is not None:
             e_hat, weight = self._estimate()
             # what acts is the estimate above the estimator's own noise; the trace keeps e_hat
-            acting = shrink_estimate(e_hat, self.estimator.meta.get("heldout_rmse"),
-                                     self.spec.estimate_floor_scale)
+            # (a user's estimator with an uncertainty: that instead of the held-out residual)
+            noise = getattr(self.estimator, "noise_floor", None) or self.estimator.meta.get("heldout_rmse")
+            acting = shrink_estimate(e_hat, noise, self.spec.estimate_floor_scale)
         else:
             e_hat, weight = {}, 1.0
             acting = e_hat

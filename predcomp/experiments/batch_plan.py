@@ -138,16 +138,39 @@ def _files_of(sc: Scenario, cache: dict[Path, str]) -> dict[str, str]:
 
 
 def _parse_names(values: Sequence[str] | None, default: Sequence[str]) -> tuple[str, ...]:
-    """Comma-separated and repeated option values, in order, without duplicates."""
+    """Comma-separated and repeated option values, in order, without duplicates (commas
+    inside a controller's ``(arguments)`` do not split)."""
+    from predcomp.control.controller_spec import split_controllers
+
     if not values:
         return tuple(default)
     out: list[str] = []
     for v in values:
-        for part in v.split(","):
-            part = part.strip()
-            if part and part not in out:
+        for part in split_controllers(v):
+            if part not in out:
                 out.append(part)
     return tuple(out)
+
+
+def _user_controllers(controllers: Sequence[str], scenario: Scenario) -> tuple[dict[str, dict], list[str]]:
+    """The hashed data of each ``module:factory`` controller by its canonical label, and the
+    problems of those that do not parse, import or build (tried once on ``scenario``)."""
+    from predcomp.control.controller_spec import is_import_spec, parse_controller_spec
+    from predcomp.sim.driver import make_controller_stack
+
+    hashed: dict[str, dict] = {}
+    problems: list[str] = []
+    for c in controllers:
+        if not is_import_spec(c):
+            continue
+        try:
+            spec = parse_controller_spec(c)
+            make_controller_stack(scenario, c)
+        except UsageError as exc:
+            problems.append(str(exc))
+            continue
+        hashed[spec.label] = spec.hashed()
+    return hashed, problems
 
 
 def _is_compensated(controller: str) -> bool:
@@ -192,8 +215,11 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
     paths
         Scenario files or folders (searched recursively for ``*.toml``).
     controllers
-        Controller stack names (comma-separated values allowed); default
-        `default_controllers`.
+        Controller stack names, or a user's ``module:factory(k=v)``
+        (`predcomp.control.controller_spec`; comma-separated values allowed); default
+        `default_controllers`. A user's controller is imported and built once here, so a
+        bad one fails before the first run; its run ids hash its import path and
+        arguments (and a file's sha256).
     contexts
         Traffic context names, ``a+b`` composes; default `DEFAULT_CONTEXTS`.
     seeds
@@ -227,7 +253,8 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
     controllers = _parse_names(controllers, default_controllers("elm" in kinds))
     context_names = _parse_names(contexts, DEFAULT_CONTEXTS)
     problems += [f"--controllers: unknown '{c}'{did_you_mean(c, CONTROLLERS)}; choose from "
-                 f"{', '.join(CONTROLLERS)}" for c in controllers if c not in CONTROLLERS]
+                 f"{', '.join(CONTROLLERS)} or give module:factory" for c in controllers
+                 if c not in CONTROLLERS and ":" not in c]
     parsed = {}
     for name in context_names:
         try:
@@ -246,6 +273,12 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
     scenarios = load_scenarios(list(paths))
     if not scenarios:
         raise UsageError("no scenarios to run")
+    user_controllers, problems = _user_controllers(controllers, scenarios[0])
+    if problems:
+        raise UsageError("\n".join(problems))
+    from predcomp.control.controller_spec import controller_label
+
+    controllers = tuple(dict.fromkeys(controller_label(c) for c in controllers))
     for c in controllers:
         kind = _model_kind_needed(c)
         lacking = [sc.name for sc in scenarios if sc.estimator.model_file is None]
@@ -307,8 +340,9 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
                             if uses_models:
                                 files["models"] = sorted(_sha256_file(Path(m), hashes)
                                                          for m in model_files)
-                            spec = {"scenario": cdata, "controller": controller, "context": cname,
-                                    "files": files}
+                            # a user's controller: its import path, arguments (and file's sha256)
+                            spec = {"scenario": cdata, "controller": user_controllers.get(controller, controller),
+                                    "context": cname, "files": files}
                             runs.append(RunSpec(run_id_of(spec), sc.name, sc.road_type, controller,
                                                 cname, seed, point, rsc, spec,
                                                 model_files if uses_models else ()))

@@ -236,8 +236,7 @@ def save_model(path: str | Path, model: EstimatorModel) -> Path:
     ``format_version``, ``predcomp_version``, ``kind``, ``feature_set``,
     ``feature_names``, ``target_names``, ``activation`` and ``meta``.
     """
-    import os
-    import tempfile
+    from predcomp.files import atomic_file
 
     path = Path(path)
     r = model.regressor
@@ -261,14 +260,8 @@ def save_model(path: str | Path, model: EstimatorModel) -> Path:
     arrays["header"] = np.array(json.dumps(header, sort_keys=True))
     if not path.parent.is_dir():
         raise UsageError(f"--out {path}: folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, "wb") as fh:  # the user's umask, not mkstemp's 0600
+        np.savez(fh, **arrays)
     return path
 
 

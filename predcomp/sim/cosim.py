@@ -15,9 +15,11 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
+from predcomp.control.controller_spec import controller_label
 from predcomp.errors import SumoError
 from predcomp.scenario import Scenario
 from predcomp.sim.driver import EgoDriver, make_driver
@@ -36,7 +38,7 @@ class RunResult:
     sumo_command: list[str] = field(default_factory=list)
 
 
-def _wait_for_take_over(sim, scenario: Scenario, controller: str,
+def _wait_for_take_over(sim, scenario: Scenario, controller: Any,
                         estimators: dict | None = None) -> EgoDriver:
     """Adopt the scenario's vehicle and step SUMO until it can be driven (<= duration_s)."""
     vehicle = scenario.ego.vehicle_params
@@ -50,7 +52,7 @@ def _wait_for_take_over(sim, scenario: Scenario, controller: str,
                  f"{scenario.duration_s:g} s")
 
 
-def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | None = None,
+def run_scenario(scenario: Scenario, controller: Any = "mpc", *, seed: int | None = None,
                  gui: bool = False, backend: str | None = None,
                  estimators: dict | None = None, stall_time_s: float = STALL_TIME_S) -> RunResult:
     """Run one scenario with one controller stack in SUMO.
@@ -61,7 +63,11 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
         A validated scenario (a new ego on its route, or plugin mode: a vehicle of a
         foreign ``.sumocfg`` taken over when it departs; the duration counts from then).
     controller
-        Controller stack name (`predcomp.control.controllers.CONTROLLERS`).
+        A controller stack name (`predcomp.control.controllers.CONTROLLERS`), a user's
+        controller as ``"module:factory(k=v)"`` (`predcomp.control.controller_spec`), a
+        factory called with the scenario's `predcomp.control.external.ControllerSetup`, or an
+        object with ``step(state, ref, time_s)``
+        (`predcomp.control.external.SteeringController`).
     seed
         SUMO seed; the scenario's when None.
     gui
@@ -69,8 +75,10 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     backend
         ``"libsumo"`` or ``"traci"``; libsumo unless ``gui``.
     estimators
-        Fitted estimators by kind (`predcomp.learning.estimators.EstimatorModel`) for the
-        compensated stacks; else the scenario's ``[estimator] model_file``.
+        Estimators by kind (``"elm"``, ``"bp"``, ``"linear"``) for the compensated stacks:
+        predcomp models (`predcomp.learning.estimators.EstimatorModel`) or objects of the
+        `predcomp.control.external.Estimator` protocol; else the scenario's ``[estimator]
+        model_file``.
     stall_time_s
         How long the ego may stand still outside a queue before the run ends
         ``stalled``, s (`STALL_TIME_S`).
@@ -147,7 +155,7 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     steps = max(len(trace), 1)
     metrics = {
         "status": outcome.status, "reason": outcome.reason, "scenario": scenario.name,
-        "road_type": scenario.road_type, "controller": controller, "seed": seed,
+        "road_type": scenario.road_type, "controller": controller_label(controller), "seed": seed,
         **tracking_metrics(trace, scenario.control_period_s, scenario.reference.station_x_m),
         **interaction_metrics(trace),
         "ego_trace_sha256": ego_trace_sha256(trace),

@@ -17,10 +17,13 @@ import dataclasses
 import logging
 import math
 import time
+from typing import Any
 
 import numpy as np
 
+from predcomp.control.controller_spec import build_stack, is_import_spec
 from predcomp.control.controllers import COMPENSATED, Controller, StepContext, make_controller
+from predcomp.control.external import ControllerSetup, ExternalStack, as_estimators
 from predcomp.control.prediction_model import lateral_prediction_error_m, prediction_error
 from predcomp.learning.features import step_inputs
 from predcomp.road.course import Course, build_course, lanes_left_of
@@ -271,6 +274,11 @@ class EgoDriver:
                         "left" if direction == LEFT else "right", length)
         return direction
 
+    @property
+    def predicted_path_xy_m(self) -> np.ndarray | None:
+        """The last predicted CG path (n, 2) a user's controller returned (`SteeringCommand`), m."""
+        return getattr(self.controller, "predicted_path_xy_m", None)
+
     def front_bumper_pose(self) -> tuple[float, float, float, float]:
         """(x_m, y_m, yaw_rad, speed_mps) of the front-bumper centre, SUMO's position."""
         st = _state_of(self.state)
@@ -325,6 +333,8 @@ class EgoDriver:
         t1 = time.perf_counter()
         if getattr(self.controller, "wants_context", False):
             self.controller.observe(self._context(state, ref, v_target, follow_accel_mps2))
+        if isinstance(self.controller, ExternalStack):  # a user's controller gets the run's time
+            self.controller.time_s = self.time_s
         ctrl = self.controller.step(state, ref)
         t2 = time.perf_counter()
         result = self.plant.step(self.state, ctrl.steer_cmd_rad, v_target, self.dt_s, follow_accel_mps2)
@@ -444,14 +454,41 @@ def course_for(scenario: Scenario, vehicle: VehicleParams, route: tuple[str, ...
     return course, start_base_s
 
 
-def make_driver(scenario: Scenario, controller_name: str, *, route: tuple[str, ...] | None = None,
+def make_controller_stack(scenario: Scenario, controller: Any, estimators: dict | None = None) -> Controller:
+    """The controller stack a run of ``scenario`` drives with.
+
+    ``controller`` is a built-in stack name (`predcomp.control.controllers.CONTROLLERS`), a
+    ``module:factory(...)`` text (`predcomp.control.controller_spec`), a factory called with
+    the scenario's `ControllerSetup`, or an object with ``step(state, ref, time_s)``
+    (`predcomp.control.external.SteeringController`). ``estimators`` may hold predcomp
+    models or objects of the `predcomp.control.external.Estimator` protocol.
+    """
+    vehicle = scenario.ego.vehicle_params
+    if not isinstance(controller, str) or is_import_spec(controller):
+        from predcomp.vehicle.bicycle import apply_mismatch
+
+        plant_model = bicycle_params(vehicle)
+        setup = ControllerSetup(plant_model=plant_model, mpc_model=apply_mismatch(plant_model, scenario.mismatch),
+                                mpc=scenario.mpc, scenario_name=scenario.name)
+        return build_stack(controller, setup)
+    if estimators is None and controller in COMPENSATED and scenario.estimator.model_file:
+        from predcomp.learning.estimators import load_model
+
+        model = load_model(scenario.estimator.model_file, scenario.estimator.features)
+        estimators = {model.kind: model}
+    return make_controller(controller, bicycle_params(vehicle), scenario.mismatch, scenario.mpc,
+                           estimators=as_estimators(estimators), compensator=scenario.compensator)
+
+
+def make_driver(scenario: Scenario, controller_name: Any, *, route: tuple[str, ...] | None = None,
                 start_lane: int | None = None,
                 start_pose: tuple[float, float, float, float] | None = None,
                 estimators: dict | None = None) -> EgoDriver:
     """The scenario's ego: plant (the resolved vehicle), controller stack and course.
 
-    ``start_pose`` (front bumper x, y, yaw, speed, as SUMO reports them) with ``route``
-    and ``start_lane`` places the ego where SUMO has a taken-over vehicle.
+    ``controller_name`` is anything `make_controller_stack` takes. ``start_pose`` (front
+    bumper x, y, yaw, speed, as SUMO reports them) with ``route`` and ``start_lane`` places
+    the ego where SUMO has a taken-over vehicle.
     """
     vehicle = scenario.ego.vehicle_params
     cg_xy = None
@@ -459,14 +496,7 @@ def make_driver(scenario: Scenario, controller_name: str, *, route: tuple[str, .
         d = vehicle.cg_to_front_m + vehicle.front_overhang_m
         cg_xy = (start_pose[0] - d * math.cos(start_pose[2]), start_pose[1] - d * math.sin(start_pose[2]))
     course, start_base_s = course_for(scenario, vehicle, route, start_lane, cg_xy)
-    if estimators is None and controller_name in COMPENSATED and scenario.estimator.model_file:
-        from predcomp.learning.estimators import load_model
-
-        model = load_model(scenario.estimator.model_file, scenario.estimator.features)
-        estimators = {model.kind: model}
-    controller = make_controller(controller_name, bicycle_params(vehicle), scenario.mismatch,
-                                 scenario.mpc, estimators=estimators,
-                                 compensator=scenario.compensator)
+    controller = make_controller_stack(scenario, controller_name, estimators)
     driver = EgoDriver(course, vehicle, controller, scenario.mu, scenario.control_period_s,
                        scenario.ego.speed_mps, start_base_s, scenario.mpc.horizon_steps,
                        overtake=OvertakePolicy() if scenario.ego.overtake else None,

@@ -48,15 +48,19 @@ class TakeOver:
     scenario
         A scenario file or a loaded `Scenario` with the ego's settings.
     controller
-        Controller stack name.
+        A controller stack name, ``"module:factory(k=v)"``, a factory or an object with
+        ``step(state, ref, time_s)``, as for `predcomp.sim.cosim.run_scenario`.
+    estimators
+        Estimators by kind for the compensated stacks (as for `run_scenario`).
     """
 
     def __init__(self, api: Any, vehicle_id: str, scenario: str | Path | Scenario,
-                 controller: str = "mpc"):
+                 controller: Any = "mpc", estimators: dict | None = None):
         from predcomp.sim.sumo_bridge import SumoBridge
 
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         self.controller = controller
+        self.estimators = estimators
         self.sim = SumoBridge.attach(api)
         step_s = self.sim.options.step_length_s
         period_s = self.scenario.control_period_s
@@ -107,7 +111,7 @@ class TakeOver:
         return ended
 
     def _try_take_over(self) -> None:
-        driver = taken_over_driver(self.sim, self.scenario, self.controller)
+        driver = taken_over_driver(self.sim, self.scenario, self.controller, self.estimators)
         if driver is not None:
             self.sim.push_ego(*driver.front_bumper_pose())
             self.session = EgoSession(self.sim, driver, self.vehicle_id)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -271,7 +272,7 @@ class EgoSession:
         return pd.DataFrame(self.rows, columns=list(TRACE_COLUMNS))
 
 
-def taken_over_driver(sim, scenario: Scenario, controller: str,
+def taken_over_driver(sim, scenario: Scenario, controller: Any,
                       estimators: dict | None = None) -> EgoDriver | None:
     """The driver for an adopted vehicle once SUMO has it on a normal edge, else None.
 
