@@ -29,6 +29,17 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_init(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from predcomp.shipped import init_folder
+
+    for folder in init_folder(Path(args.dir), force=args.force):
+        print(f"wrote {folder}/")
+    print(f"next: cd {args.dir} && predcomp validate scenarios/ && predcomp evaluate --out results/")
+    return 0
+
+
 def _cmd_nets_build(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -299,6 +310,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     from predcomp.errors import UsageError
 
+    from predcomp.shipped import shipped_root
+
+    if args.scenarios is None:  # ./scenarios, else the installed package's own
+        args.scenarios = "scenarios" if Path("scenarios").is_dir() else str(shipped_root() / "scenarios")
     root, out = Path(args.scenarios), Path(args.out)
     road_scenarios = sorted(str(p) for p in root.glob("*.toml"))
     if not road_scenarios or not (root / "training").is_dir():
@@ -522,13 +537,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="the default evaluation: collect + train the estimator, batch every "
                        "road scenario x controller x traffic context, report")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (resumable)")
-    p.add_argument("--scenarios", default="scenarios", metavar="DIR",
-                   help="folder with the road scenarios (*.toml) and training/ (default: scenarios)")
+    p.add_argument("--scenarios", default=None, metavar="DIR",
+                   help="folder with the road scenarios (*.toml) and training/ (default: ./scenarios, else "
+                        "the shipped ones)")
     p.add_argument("--workers", type=int, default=2, help="parallel SUMO processes (default 2)")
     p.add_argument("--seeds", default=EVALUATE_SEEDS, metavar="1,2,5-7",
                    help=f"seeds of every run (default {EVALUATE_SEEDS}: enough pairs per cell for a "
                         "confidence interval and a paired test)")
     p.set_defaults(handler=_cmd_evaluate)
+
+    p = sub.add_parser("init", help="copy the shipped scenarios/ and sumo_nets/ into DIR (a working copy)")
+    p.add_argument("dir", metavar="DIR", help="folder to write (created if missing)")
+    p.add_argument("--force", action="store_true", help="write over DIR/scenarios and DIR/sumo_nets")
+    p.set_defaults(handler=_cmd_init)
 
     p = sub.add_parser("nets", help="build or regenerate the SUMO road networks")
     nets_sub = p.add_subparsers(dest="nets_command", required=True, metavar="ACTION")

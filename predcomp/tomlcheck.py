@@ -200,12 +200,16 @@ def repo_root(start: Path) -> Path | None:
 
 def candidate_paths(raw: str | Path, folder: Path) -> list[Path]:
     """Where a configuration file's relative path ``raw`` may be: in ``folder`` (the naming
-    file's), then at the repository root (`repo_root`); an absolute path as given."""
+    file's), then at the repository root (`repo_root`), then among the shipped files
+    (`predcomp.shipped.shipped_root`: a copied shipped scenario still finds its net); an
+    absolute path as given."""
+    from predcomp.shipped import shipped_root
+
     path = Path(raw)
     if path.is_absolute():
         return [path]
     tried = [folder / path]
-    root = repo_root(folder.resolve())
-    if root is not None and root / path not in tried:
-        tried.append(root / path)
+    for root in (repo_root(folder.resolve()), shipped_root()):
+        if root is not None and root / path not in tried and root.resolve() / path not in tried:
+            tried.append(root / path)
     return tried

@@ -20,7 +20,7 @@ import predcomp
 PACKAGE = Path(predcomp.__file__).resolve().parent
 #: lowest first; a module may import its own layer and the ones before it
 LAYERS = (
-    ("predcomp.errors", "predcomp.scalar", "predcomp.tomlcheck", "predcomp.files"),
+    ("predcomp.errors", "predcomp.scalar", "predcomp.tomlcheck", "predcomp.files", "predcomp.shipped"),
     ("predcomp.learning",),
     ("predcomp.vehicle",),
     ("predcomp.road",),

@@ -2,10 +2,13 @@
 
 import json
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 
 from predcomp.road.nets import find_netconvert
@@ -25,13 +28,58 @@ def readme_blocks(language: str, section: str) -> list[str]:
 
 
 def test_python_api_snippet_runs(monkeypatch):
-    [snippet] = [b for b in readme_blocks("python", "Python API") if "run_scenario" in b]
+    [snippet] = [b for b in readme_blocks("python", "Python API") if "result.trace " in b]
     monkeypatch.chdir(REPO)  # its scenario path is relative to the repository
     scope: dict = {}
     exec(compile(snippet, "README.md (Python API)", "exec"), scope)  # noqa: S102 - our README
     result = scope["result"]
     assert result.metrics["status"] == "completed", result.metrics["reason"]
     assert len(result.trace) == 200  # 10 s at 0.05 s
+
+
+def test_own_controller_snippet_runs(monkeypatch, capsys):
+    [snippet] = [b for b in readme_blocks("python", "Python API") if "class CurvaturePursuit" in b]
+    monkeypatch.chdir(REPO)
+    scope: dict = {}
+    exec(compile(snippet, "README.md (Your own controller)", "exec"), scope)  # noqa: S102 - our README
+    mine, mpc = scope["mine"], scope["mpc"]
+    assert mine.metrics["status"] == "completed", mine.metrics["reason"]
+    assert mine.metrics["controller"] == "curvature-pursuit"
+    assert len(mine.trace) == len(mpc.trace) == 200
+    # measured 0.094 m (the MPC 0.049 m): a working law, not a tuned one
+    assert 0.02 < mine.metrics["rms_lat_err_m"] < 0.3
+    assert "curvature-pursuit" in capsys.readouterr().out
+
+
+def test_own_estimator_snippet_runs(monkeypatch):
+    [snippet] = [b for b in readme_blocks("python", "Python API") if "class RidgeEstimator" in b]
+    monkeypatch.chdir(REPO)
+    scope: dict = {}
+    exec(compile(snippet, "README.md (Your own estimator)", "exec"), scope)  # noqa: S102 - our README
+    result = scope["result"]
+    assert result.metrics["status"] == "completed", result.metrics["reason"]
+    hat = result.trace["pred_err_hat_m"].to_numpy(dtype=float)
+    assert np.isfinite(hat).all() and np.abs(hat).max() > 1e-4  # the user's estimate was used
+    assert result.metrics["rms_lat_err_m"] < 0.1  # measured 0.046 m
+
+
+def test_own_controller_batch_and_report_commands_run(tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    from predcomp.cli import main
+
+    [block] = [b for b in readme_blocks("bash", "Python API") if "examples.lookahead_pursuit" in b]
+    monkeypatch.chdir(REPO)  # "from the repository root"
+    out = tmp_path / "own"
+    for line in block.strip().splitlines():
+        argv = shlex.split(line.replace("results/own", str(out)))
+        assert argv[0] == "predcomp"
+        assert main(argv[1:]) == 0, line
+    label = "examples.lookahead_pursuit:make_controller(lookahead_s=0.9)"
+    metrics = pd.read_csv(out / "metrics.csv")
+    assert sorted(set(metrics["controller"])) == sorted({"mpc", label})
+    assert (metrics["status"] == "completed").all()
+    report = (out / "report.md").read_text()
+    assert f"`{label}` − `mpc`" in report
 
 
 def city(d: Path, toml: str) -> None:

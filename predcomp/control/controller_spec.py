@@ -236,14 +236,14 @@ def _call(factory: Any, setup: ControllerSetup, arguments: dict[str, Any], label
 def build_stack(controller: Any, setup: ControllerSetup) -> ExternalStack:
     """A controller stack for one run from a spec text, a factory, or a controller object.
 
-    A spec's factory (and a callable without a ``step`` method) is called as
+    A spec's factory (and a class, or a callable without a ``step`` method) is called as
     ``factory(setup, **arguments)`` and must return an object with
     ``step(state, ref, time_s)``; an object with ``step`` is used as it is.
     """
     if isinstance(controller, str):
         spec = parse_controller_spec(controller)
         return ExternalStack(_call(load_factory(spec), setup, spec.arguments, spec.label), name=spec.label)
-    if callable(getattr(controller, "step", None)):
+    if not isinstance(controller, type) and callable(getattr(controller, "step", None)):
         return ExternalStack(controller, name=controller_label(controller))
     if callable(controller):
         made = _call(controller, setup, {}, controller_label(controller))

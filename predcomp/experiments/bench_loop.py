@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
+from predcomp.shipped import shipped_root
+
+REPO = shipped_root()  # the checkout, or the installed package data
 #: Shipped free-flow scenarios the loop's real-time factor is taken on.
 FREE_FLOW = ("motorway_curve", "rural_sbend", "exit_loop_ramp", "paper_dlc_half_75kmh")
 DENSE = "traffic/motorway_dense"

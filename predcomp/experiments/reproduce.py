@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from predcomp.shipped import shipped_root
 from predcomp.control.compensator import DEFAULT_INJECTION_GAIN, DEFAULT_LIMIT_RAD
 from predcomp.errors import UsageError
 from predcomp.experiments import loop_gain, residual, robust, tuning
@@ -48,7 +49,7 @@ from predcomp.scenario import Scenario, load_scenario, load_scenarios
 
 logger = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = shipped_root()  # the checkout, or the installed package data
 TRAINING_DIR = REPO / "scenarios" / "training"
 TEST_SCENARIOS = {"": REPO / "scenarios" / "paper_dlc_75kmh.toml",
                   "half_": REPO / "scenarios" / "paper_dlc_half_75kmh.toml"}

@@ -28,11 +28,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from predcomp.shipped import shipped_root
 from predcomp.experiments.regime import KMH, dlc_variant
 from predcomp.scenario import Scenario, load_scenario
 from predcomp.vehicle.vehicles import DEFAULT_PRESET, preset
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = shipped_root()  # the checkout, or the installed package data
 SCENARIOS = REPO / "scenarios"
 #: Controllers run on every condition (the estimator-free ones are the references:
 #: the MPC alone, the MPC with the plant's own parameters, the true error).
