@@ -264,3 +264,54 @@ def test_user_controller_through_batch_local_and_dask_and_report(short, tmp_path
     assert main(["report", str(dask)]) == 0
     report = (dask / "report.md").read_text()
     assert f"`{EXAMPLE}` − `mpc`" in report and "`mpc` RMS, cm" in report
+
+
+@pytest.mark.sumo
+@pytest.mark.slow
+def test_takeover_drives_with_a_user_controller_object(tmp_path):
+    import subprocess
+    import sys
+
+    from test_readme_snippets import city
+
+    toml = textwrap.dedent('''\
+        road_type = "other"
+        sumocfg = "my_city.sumocfg"
+        duration_s = 60.0
+        [ego]
+        take_over = "veh42"
+        speed_mps = 15.0
+        ''')
+    city(tmp_path, toml)
+    script = textwrap.dedent(f'''\
+        import json, sys
+        sys.path.insert(0, {str(REPO)!r})
+        import libsumo as traci
+        from predcomp import TakeOver
+        from examples.lookahead_pursuit import make_controller
+
+        calls = []
+        def factory(setup):
+            made = make_controller(setup, lookahead_s=0.9)
+            step = made.step
+            made.step = lambda state, ref, time_s: calls.append(time_s) or step(state, ref, time_s)
+            return made
+
+        traci.start(["sumo", "-c", "my_city.sumocfg", "--step-length", "0.05", "--lateral-resolution", "0.5"])
+        ego = TakeOver(traci, "veh42", "takeover.toml", controller=factory)
+        while traci.simulation.getMinExpectedNumber() > 0 and not ego.outcome:
+            traci.simulationStep()
+            ego.step()
+        trace = ego.trace()
+        traci.close()
+        print(json.dumps({{"status": ego.outcome.status if ego.outcome else None, "rows": len(trace),
+                          "calls": len(calls), "qp": sorted(set(trace["qp_status"])),
+                          "max_abs_lat_err_m": float(trace["lat_err_m"].abs().max())}}))
+        ''')
+    (tmp_path / "drive.py").write_text(script)
+    proc = subprocess.run([sys.executable, "drive.py"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert run["status"] == "route_end", run
+    assert run["calls"] == run["rows"] > 400 and run["qp"] == ["none"]
+    assert run["max_abs_lat_err_m"] < 1.0  # measured 0.51 m: pure pursuit cuts the bends
