@@ -120,9 +120,6 @@ class ExternalStack:
         self.time_s = 0.0
         self.predicted_path_xy_m: np.ndarray | None = None
 
-    def observe(self, context: Any) -> None:  # the driver's hook, unused
-        return None
-
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
         t0 = time.perf_counter()
         out = self.controller.step(state, ref, self.time_s)
