@@ -315,3 +315,19 @@ def test_takeover_drives_with_a_user_controller_object(tmp_path):
     assert run["status"] == "route_end", run
     assert run["calls"] == run["rows"] > 400 and run["qp"] == ["none"]
     assert run["max_abs_lat_err_m"] < 1.0  # measured 0.51 m: pure pursuit cuts the bends
+
+
+@pytest.mark.sumo
+def test_show_path_draws_and_replaces_one_polygon():
+    import libsumo
+
+    from predcomp.sim.sumo_bridge import SumoBridge, SumoOptions
+
+    with SumoBridge.start(REPO / "sumo_nets" / "rural_sbend" / "rural_sbend.net.xml", SumoOptions()) as sim:
+        sim.show_path([(0.0, 0.0), (10.0, 1.0), (math.nan, 2.0), (20.0, 3.0)])
+        assert [tuple(p) for p in libsumo.polygon.getShape("predcomp.predicted_path")] == [
+            (0.0, 0.0), (10.0, 1.0), (20.0, 3.0)]
+        sim.show_path(np.array([[1.0, 1.0], [2.0, 2.0]]))
+        sim.show_path([(5.0, 5.0)])  # too short: the last path stays
+        assert [tuple(p) for p in libsumo.polygon.getShape("predcomp.predicted_path")] == [(1.0, 1.0), (2.0, 2.0)]
+        assert list(libsumo.polygon.getIDList()) == ["predcomp.predicted_path"]

@@ -42,8 +42,9 @@ class SteeringCommand:
         frame), or None. With it the trace's ``pred_err_*`` columns hold
         ``actual - predicted_next``, as for the MPC stacks.
     predicted_path_xy_m
-        The controller's predicted CG path, shape (n, 2), world frame, m, or None; kept
-        on the driver (`predcomp.sim.driver.EgoDriver.predicted_path_xy_m`) for a viewer.
+        The controller's predicted CG path, shape (n, 2), world frame, m, or None; drawn
+        in sumo-gui (``gui``) and kept on the driver
+        (`predcomp.sim.driver.EgoDriver.predicted_path_xy_m`).
     """
 
     steer_rad: float

@@ -113,6 +113,8 @@ class EgoSession:
         t0 = time.perf_counter()
         sim.push_ego(*driver.front_bumper_pose())
         self.push_s += time.perf_counter() - t0
+        if sim.options.gui and driver.predicted_path_xy_m is not None:  # a user's controller's plan
+            sim.show_path(driver.predicted_path_xy_m)
         return None
 
     def _at_route_end(self, speed_mps: float) -> bool:

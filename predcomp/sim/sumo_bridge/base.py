@@ -43,6 +43,7 @@ class _BridgeBase:
         self._backend = backend
         self._cmd = list(cmd)
         self._options = options
+        self._drawn_polygons: set[str] = set()  # ids `show_path` added
         self._closed = False
         self._process: subprocess.Popen[bytes] | None = None
         self._tmpdir: Path | None = None

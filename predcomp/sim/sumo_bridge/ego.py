@@ -186,6 +186,30 @@ class _EgoControl(_BridgeBase):
         with self._translate("read the ego's route"):
             return tuple(self._api.vehicle.getRoute(ego.ego_id))
 
+    def show_path(self, xy_m: Sequence[Sequence[float]], polygon_id: str = "predcomp.predicted_path",
+                  color: tuple[int, int, int, int] = (255, 0, 255, 255)) -> None:
+        """Draw a path as an unfilled SUMO polygon (a line in sumo-gui), replacing the last one.
+
+        Parameters
+        ----------
+        xy_m
+            Points (n, 2) in the world frame, m; non-finite ones are left out, and a path
+            of fewer than 2 points is not drawn.
+        polygon_id, color
+            The polygon's id and RGBA colour.
+        """
+        self._check_open()
+        points = [(float(x), float(y)) for x, y in xy_m if _finite(x) and _finite(y)]
+        if len(points) < 2:
+            return
+        drawn = self._drawn_polygons
+        with self._translate(f"draw the polygon {polygon_id!r}"):
+            if polygon_id in drawn:
+                self._api.polygon.setShape(polygon_id, points)
+            else:
+                self._api.polygon.add(polygon_id, points, color, False, "predcomp", 10, 0.3)
+                drawn.add(polygon_id)
+
     def push_ego(
         self, front_bumper_x_m: float, front_bumper_y_m: float, yaw_rad: float, speed_mps: float, *, keep_route: int = 2
     ) -> None:
