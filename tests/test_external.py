@@ -331,3 +331,25 @@ def test_show_path_draws_and_replaces_one_polygon():
         sim.show_path([(5.0, 5.0)])  # too short: the last path stays
         assert [tuple(p) for p in libsumo.polygon.getShape("predcomp.predicted_path")] == [(1.0, 1.0), (2.0, 2.0)]
         assert list(libsumo.polygon.getIDList()) == ["predcomp.predicted_path"]
+
+
+def test_a_user_controller_that_raises_is_named_with_the_time():
+    class Broken:
+        name = "broken"
+
+        def step(self, state, ref, time_s):
+            if time_s > 0.2:
+                raise ZeroDivisionError("division by zero")
+            return 0.0
+
+    with pytest.raises(UsageError, match=r"controller 'broken' raised ZeroDivisionError at t = 0.25 s"):
+        drive(load_scenario(HALF), Broken(), steps=10)
+
+    class Wrong:
+        name = "wrong"
+
+        def step(self, state, ref, time_s):
+            return "left"
+
+    with pytest.raises(UsageError, match="must return a float or a SteeringCommand, got str"):
+        drive(load_scenario(HALF), Wrong(), steps=1)

@@ -110,7 +110,9 @@ class ExternalStack:
     """A `SteeringController` as one of the loop's controller stacks.
 
     Times each call, turns a float or `SteeringCommand` into a `ControlOutput` and holds
-    the actuator where it is when the command is not finite.
+    the actuator where it is when the command is not finite; an exception of the user's
+    ``step`` becomes a `UsageError` naming the controller and the time (a batch records it
+    as the run's ``error`` row).
     """
 
     def __init__(self, controller: SteeringController, name: str | None = None):
@@ -123,7 +125,11 @@ class ExternalStack:
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
         t0 = time.perf_counter()
-        out = self.controller.step(state, ref, self.time_s)
+        try:
+            out = self.controller.step(state, ref, self.time_s)
+        except Exception as exc:  # the user's code: one line naming it, not predcomp's traceback
+            raise UsageError(f"controller {self.name!r} raised {type(exc).__name__} at t = {self.time_s:.2f} s: "
+                             f"{exc}") from exc
         elapsed = time.perf_counter() - t0
         if isinstance(out, SteeringCommand):
             steer, predicted, self.predicted_path_xy_m = out.steer_rad, out.predicted_next, out.predicted_path_xy_m
