@@ -309,7 +309,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from predcomp.errors import UsageError
-
     from predcomp.shipped import shipped_root
 
     if args.scenarios is None:  # ./scenarios, else the installed package's own
