@@ -24,7 +24,7 @@ import pytest
 from predcomp.cli import main
 from predcomp.errors import PredcompError
 from predcomp.experiments import batch as batch_mod
-from predcomp.experiments import results as results_mod
+from predcomp import files as files_mod  # the atomic writes' os.fdopen
 from predcomp.experiments.batch import run_batch
 from predcomp.experiments.batch_plan import plan_batch
 from predcomp.experiments.executors import execute_run
@@ -115,12 +115,12 @@ def test_worker_killed_mid_run_then_resume(plan, reference, tmp_path):
 _KILL_IN_WRITE = """
 import os, signal, sys
 from pathlib import Path
-from predcomp.experiments import results
+from predcomp import files
 from predcomp.experiments.batch import run_batch
 from predcomp.experiments.batch_plan import plan_batch
 
 target = sys.argv[3]
-orig = results.os.fdopen
+orig = files.os.fdopen
 
 
 class Dying:
@@ -146,7 +146,7 @@ def fdopen(fd, *args, **kwargs):
     return fh
 
 
-results.os.fdopen = fdopen
+files.os.fdopen = fdopen
 plan = plan_batch([sys.argv[1]], {controllers!r}, {contexts!r}, {seeds!r})
 run_batch(plan, sys.argv[2], executor="serial")
 """
@@ -196,7 +196,7 @@ class _DiskFull(io.TextIOBase):
 
 
 def _disk_full_on(monkeypatch, name: str, times: int = 1_000_000) -> dict:
-    orig = results_mod.os.fdopen
+    orig = files_mod.os.fdopen
     hits = {"n": 0}
 
     def fdopen(fd, *args, **kwargs):
@@ -206,7 +206,7 @@ def _disk_full_on(monkeypatch, name: str, times: int = 1_000_000) -> dict:
             return _DiskFull(fh)
         return fh
 
-    monkeypatch.setattr(results_mod.os, "fdopen", fdopen)
+    monkeypatch.setattr(files_mod.os, "fdopen", fdopen)
     return hits
 
 
