@@ -68,8 +68,16 @@ def test_a_failed_atomic_write_leaves_the_old_file(tmp_path):
 @pytest.mark.sumo
 @pytest.mark.slow
 def test_the_wheel_runs_a_shipped_scenario_outside_the_repository(tmp_path):
+    import shutil
+
+    source = tmp_path / "source"  # a copy: the build leaves build/ and *.egg-info beside its sources
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(REPO / name, source / name)
+    for name in ("predcomp", "scenarios", "sumo_nets"):
+        shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
     wheels = tmp_path / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(REPO)],
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(source)],
                    check=True, capture_output=True, timeout=600)
     [wheel] = wheels.glob("predcomp-*.whl")
     venv = tmp_path / "venv"
