@@ -29,6 +29,17 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_init(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from predcomp.shipped import init_folder
+
+    for folder in init_folder(Path(args.dir), force=args.force):
+        print(f"wrote {folder}/")
+    print(f"next: cd {args.dir} && predcomp validate scenarios/ && predcomp evaluate --out results/")
+    return 0
+
+
 def _cmd_nets_build(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -171,20 +182,22 @@ def _times(factor: float) -> str:
 def _cmd_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from predcomp.control.controllers import COMPENSATED, CONTROLLERS
-    from predcomp.errors import ScenarioError, UsageError
-    from predcomp.experiments.results import write_run
+    from predcomp.control.controller_spec import check_controller_names
+    from predcomp.control.controllers import COMPENSATED
+    from predcomp.errors import ScenarioError
+    from predcomp.experiments.results import check_run_out, run_folder_name, write_run
     from predcomp.scenario import load_scenarios
     from predcomp.sim.cosim import run_scenario
+    from predcomp.sim.driver import make_controller_stack
     from predcomp.sim.records import COMPLETED
-    from predcomp.tomlcheck import did_you_mean
 
     scenarios = load_scenarios(args.scenarios)
     controllers = args.controller or ["mpc"]
-    for name in controllers:
-        if name not in CONTROLLERS:
-            raise UsageError(f"--controller: unknown '{name}'{did_you_mean(name, CONTROLLERS)}; "
-                             f"choose from {', '.join(CONTROLLERS)}")
+    check_controller_names(controllers)
+    for name in controllers:  # a user's controller imports and builds before anything runs
+        if ":" in name:
+            make_controller_stack(scenarios[0], name)
+    check_run_out(Path(args.out), args.overwrite)
     from predcomp.learning.estimators import load_estimators
 
     estimators = load_estimators(args.model) if args.model else None
@@ -213,7 +226,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 watcher = Watcher(watch)
             result = run_scenario(sc, name, seed=args.seed, backend=args.backend,
                                   estimators=estimators, watch=watcher)
-            run_dir = out if single else out / f"{sc.name}__{name}"
+            run_dir = out if single else out / run_folder_name(sc.name, result.metrics["controller"])
             write_run(run_dir, result.trace, result.metrics)
             print(_summary_line(result.metrics))
             if result.outcome.status != COMPLETED:
@@ -344,7 +357,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from predcomp.errors import UsageError
+    from predcomp.shipped import shipped_root
 
+    if args.scenarios is None:  # ./scenarios, else the installed package's own
+        args.scenarios = "scenarios" if Path("scenarios").is_dir() else str(shipped_root() / "scenarios")
     root, out = Path(args.scenarios), Path(args.out)
     road_scenarios = sorted(str(p) for p in root.glob("*.toml"))
     if not road_scenarios or not (root / "training").is_dir():
@@ -501,7 +517,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario .toml files or folders")
     p.add_argument("--controller", action="append", metavar="NAME",
                    help="controller stack (repeatable; default mpc): mpc, mpc-ideal, pure-pursuit, stanley, "
-                        "mpc+elm, mpc+bp, mpc+linear, mpc+elm-model, mpc+linear-model, mpc+oracle, mpc+oracle-model")
+                        "mpc+elm, mpc+bp, mpc+linear, mpc+elm-model, mpc+linear-model, mpc+oracle, mpc+oracle-model, "
+                        "or your own: module:factory or file.py:factory, optionally with (keyword=value, ...)")
     p.add_argument("--model", action="append", metavar="FILE",
                    help="estimator model file from `predcomp train` (repeatable, one per kind; "
                         "default: the scenario's [estimator] model_file)")
@@ -525,6 +542,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SUMO backend (default libsumo; traci with --gui)")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when a run ends early (collision, off road, divergence, ...)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out folder that holds other files (default: refuse, unless it is "
+                        "empty or an earlier `predcomp run` result)")
     p.set_defaults(handler=_cmd_run)
 
     p = sub.add_parser("batch", help="run scenario x context x controller x seed (and sweeps), "
@@ -542,7 +562,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (rerun to resume)")
     p.add_argument("--controllers", action="append", metavar="A,B",
                    help="controller stacks (comma-separated, repeatable; default: mpc, mpc+elm or "
-                        "mpc-ideal, pure-pursuit, stanley)")
+                        "mpc-ideal, pure-pursuit, stanley); your own as module:factory(keyword=value, ...)")
     p.add_argument("--contexts", action="append", metavar="A,B",
                    help="traffic contexts (comma-separated, repeatable, compose with '+'; default: "
                         "free, light, dense, lead_brake, cut_in, overtake, merge; 'scenario' = the "
@@ -576,13 +596,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="the default evaluation: collect + train the estimator, batch every "
                        "road scenario x controller x traffic context, report")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (resumable)")
-    p.add_argument("--scenarios", default="scenarios", metavar="DIR",
-                   help="folder with the road scenarios (*.toml) and training/ (default: scenarios)")
+    p.add_argument("--scenarios", default=None, metavar="DIR",
+                   help="folder with the road scenarios (*.toml) and training/ (default: ./scenarios, else "
+                        "the shipped ones)")
     p.add_argument("--workers", type=int, default=2, help="parallel SUMO processes (default 2)")
     p.add_argument("--seeds", default=EVALUATE_SEEDS, metavar="1,2,5-7",
                    help=f"seeds of every run (default {EVALUATE_SEEDS}: enough pairs per cell for a "
                         "confidence interval and a paired test)")
     p.set_defaults(handler=_cmd_evaluate)
+
+    p = sub.add_parser("init", help="copy the shipped scenarios/ and sumo_nets/ into DIR (a working copy)")
+    p.add_argument("dir", metavar="DIR", help="folder to write (created if missing)")
+    p.add_argument("--force", action="store_true", help="write over DIR/scenarios and DIR/sumo_nets")
+    p.set_defaults(handler=_cmd_init)
 
     p = sub.add_parser("nets", help="build or regenerate the SUMO road networks")
     nets_sub = p.add_subparsers(dest="nets_command", required=True, metavar="ACTION")

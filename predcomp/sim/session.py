@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -120,6 +121,8 @@ class EgoSession:
         t0 = time.perf_counter()
         sim.push_ego(*driver.front_bumper_pose())
         self.push_s += time.perf_counter() - t0
+        if sim.options.gui and driver.predicted_path_xy_m is not None:  # a user's controller's plan
+            sim.show_path(driver.predicted_path_xy_m)
         return None
 
     def _at_route_end(self, speed_mps: float) -> bool:
@@ -288,7 +291,7 @@ class EgoSession:
         return pd.DataFrame(self.rows, columns=list(TRACE_COLUMNS))
 
 
-def taken_over_driver(sim, scenario: Scenario, controller: str,
+def taken_over_driver(sim, scenario: Scenario, controller: Any,
                       estimators: dict | None = None) -> EgoDriver | None:
     """The driver for an adopted vehicle once SUMO has it on a normal edge, else None.
 
