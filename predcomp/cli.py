@@ -179,7 +179,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from predcomp.sim.records import COMPLETED
     from predcomp.tomlcheck import did_you_mean
 
-    scenarios = load_scenarios(args.scenarios)
+    from predcomp.scenario import with_settings
+
+    scenarios = [with_settings(sc, args.settings) for sc in load_scenarios(args.scenarios)]
     controllers = args.controller or ["mpc"]
     for name in controllers:
         if name not in CONTROLLERS:
@@ -243,7 +245,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: folder {out.parent} does not exist")
-    scenarios = load_scenarios(args.scenarios)
+    from predcomp.scenario import with_settings
+
+    scenarios = [with_settings(sc, args.settings) for sc in load_scenarios(args.scenarios)]
     table, metrics = collect(scenarios, args.controller, seed=args.seed)
     write_atomic(out, table.to_csv(index=False, float_format="%.9g"))
     for m in metrics:
@@ -279,11 +283,33 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     if args.runs < 1 or args.workers < 1:
         raise UsageError(f"--runs and --workers must be >= 1, got {args.runs} and {args.workers}")
     settings = ReproduceSettings(train=TrainSettings(seed=args.seed), figures=not args.no_figures,
-                                 robust_runs=args.runs, workers=args.workers, tune_mpc=not args.no_tuning)
+                                 robust_runs=args.runs, workers=args.workers, tune_mpc=not args.no_tuning,
+                                 settings_file=Path(args.settings) if args.settings else None)
     result = reproduce(Path(args.out), settings, progress=print)
     for name, t in {**result["targets"], **result.get("robust_targets", {})}.items():
         print(f"{'reached' if t['reached'] else 'MISSED '}  {name}")
     print(f"wrote {args.out}/paper_comparison.md and paper_comparison.json")
+    return 0
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from predcomp.errors import UsageError
+    from predcomp.experiments.tuning import write_tuned
+    from predcomp.scenario import load_scenarios
+
+    out = Path(args.out)
+    if out.suffix != ".toml":
+        raise UsageError(f"--out {out}: the settings file must end in .toml")
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: folder {out.parent} does not exist")
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    training = load_scenarios([args.training])
+    written = write_tuned(out, training, args.training, args.workers, progress=print)
+    for f in written:
+        print(f"wrote {f}")
     return 0
 
 
@@ -295,19 +321,39 @@ EVALUATE_SEEDS = "1-3"
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from predcomp.control.settings import DEFAULT_SETTINGS_FILE
     from predcomp.errors import UsageError
+    from predcomp.experiments.evaluate import STACKS, check_stacks, train_models
+    from predcomp.scenario import load_scenarios, with_settings
 
     root, out = Path(args.scenarios), Path(args.out)
     road_scenarios = sorted(str(p) for p in root.glob("*.toml"))
     if not road_scenarios or not (root / "training").is_dir():
         raise UsageError(f"--scenarios {root}: expected road scenarios (*.toml) and a training/ folder")
+    if args.tune and args.settings:
+        raise UsageError("--tune and --settings: give one (--tune writes DIR/settings.toml and uses it)")
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    stacks = [c.strip() for text in args.controllers or [",".join(STACKS)] for c in text.split(",") if c.strip()]
+    check_stacks(stacks)
     out.mkdir(parents=True, exist_ok=True)
-    model = str(out / "elm.npz")
+    settings = args.settings  # None: each scenario's (without a settings key: the shipped file)
+    if args.tune:
+        print("== predcomp tune", flush=True)
+        code = main(["tune", "--out", str(out / "settings.toml"), "--training", str(root / "training"),
+                     "--workers", str(args.workers)])
+        if code:
+            return code
+        settings = str(out / "settings.toml")
+    shown = settings or f"each scenario's, by default {DEFAULT_SETTINGS_FILE}"
+    print(f"== train: the models of {', '.join(stacks)} (settings: {shown})", flush=True)
+    training = [with_settings(sc, settings) for sc in load_scenarios([root / "training"])]
+    models = train_models(stacks, training, out, progress=print)
     steps = [
-        ["collect", str(root / "training"), "--out", str(out / "train.csv")],
-        ["train", str(out / "train.csv"), "--out", model, "--features", "invariant"],
-        ["batch", *road_scenarios, "--out", str(out), "--model", model, "--workers", str(args.workers),
-         "--seeds", args.seeds],
+        ["batch", *road_scenarios, "--out", str(out), "--controllers", ",".join(stacks),
+         *[a for m in models for a in ("--model", str(m))], "--workers", str(args.workers),
+         "--seeds", args.seeds, *(["--settings", settings] if settings else []),
+         *(["--contexts", args.contexts] if args.contexts else [])],
         ["report", str(out)],
     ]
     for argv in steps:
@@ -373,7 +419,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     seeds = None
     if args.seeds:
         seeds = [s for text in args.seeds for s in parse_seeds(text)]
-    plan = plan_batch(args.scenarios, args.controllers, args.contexts, seeds, models=args.model or ())
+    plan = plan_batch(args.scenarios, args.controllers, args.contexts, seeds, models=args.model or (),
+                      settings=args.settings)
     out = Path(args.out)
     done = sum(is_finished(out, r.run_id) for r in plan.runs)
     print(f"{len(plan.runs)} runs of {len(plan.inputs)} scenario file(s), {done} already finished; "
@@ -435,6 +482,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+SETTINGS_HELP = ("controller settings file (`predcomp tune` writes one; 'none': the built-in defaults; "
+                 "default: the scenario's settings key, else the shipped settings/tuned.toml)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="predcomp",
@@ -465,6 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SUMO backend (default libsumo; traci with --gui)")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when a run ends early (collision, off road, divergence, ...)")
+    p.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
     p.set_defaults(handler=_cmd_run)
 
     p = sub.add_parser("batch", help="run scenario x context x controller x seed (and sweeps), "
@@ -501,6 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (terminal) or progress lines (stderr not a terminal)")
     p.add_argument("--strict", action="store_true", help="exit 1 when a run failed (raised, worker died)")
+    p.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
     p.set_defaults(handler=_cmd_batch)
 
     p = sub.add_parser("bench", help="measure controller, plant, loop, estimator and batch speed in one run; "
@@ -513,15 +566,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR", help="a batch results folder (with metrics.csv)")
     p.set_defaults(handler=_cmd_report)
 
-    p = sub.add_parser("evaluate", help="the default evaluation: collect + train the estimator, batch every "
-                       "road scenario x controller x traffic context, report")
+    p = sub.add_parser("evaluate", help="the default evaluation: train every model the stacks need, batch "
+                       "every road scenario x controller x traffic context with the shipped settings, report")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (resumable)")
     p.add_argument("--scenarios", default="scenarios", metavar="DIR",
                    help="folder with the road scenarios (*.toml) and training/ (default: scenarios)")
     p.add_argument("--workers", type=int, default=2, help="parallel SUMO processes (default 2)")
     p.add_argument("--seeds", default=EVALUATE_SEEDS, metavar="1,2,5-7",
                    help=f"seeds of every run (default {EVALUATE_SEEDS}: enough pairs per cell for a "
-                        "confidence interval and a paired test)")
+                        "confidence interval, and per road type for a paired test)")
+    p.add_argument("--controllers", action="append", metavar="A,B",
+                   help="controller stacks (comma-separated, repeatable; default: "
+                        "mpc, mpc-ideal, mpc+elm, mpc+elm-residual, pure-pursuit, stanley); "
+                        "the models they need are trained first")
+    p.add_argument("--contexts", metavar="A,B",
+                   help="traffic contexts (default: batch's default contexts)")
+    settings_group = p.add_mutually_exclusive_group()
+    settings_group.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
+    settings_group.add_argument("--tune", action="store_true",
+                                help="tune first on the training scenarios (`predcomp tune`, writes "
+                                     "DIR/settings.toml) and run with those settings")
     p.set_defaults(handler=_cmd_evaluate)
 
     p = sub.add_parser("nets", help="build or regenerate the SUMO road networks")
@@ -571,6 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DATA.csv", help="output table, one row per control step")
     p.add_argument("--controller", default="mpc", help="controller stack (default mpc)")
     p.add_argument("--seed", type=int, default=None, help="SUMO seed (default: each scenario's)")
+    p.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
     p.set_defaults(handler=_cmd_collect)
 
     p = sub.add_parser("train", help="fit ELM (and BP, linear baselines) on collected data; compare them")
@@ -593,7 +658,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="parallel processes for the perturbed runs (default 2)")
     p.add_argument("--no-tuning", action="store_true",
                    help="keep the scenarios' MPC weights and the default compensator gains (no baseline tuning)")
+    p.add_argument("--settings", metavar="FILE",
+                   help="take the MPC and compensation settings from this file instead of tuning")
     p.set_defaults(handler=_cmd_reproduce)
+
+    p = sub.add_parser("tune", help="choose the MPC's weights and the compensation on the training scenarios; "
+                                    "write a settings file")
+    p.add_argument("--out", required=True, metavar="FILE.toml",
+                   help="settings file (the tuning tables go beside it: <stem>-mpc_tuning.csv, "
+                        "<stem>-compensation_tuning.csv)")
+    p.add_argument("--training", default="scenarios/training", metavar="DIR",
+                   help="training scenarios (default scenarios/training)")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.set_defaults(handler=_cmd_tune)
 
     return parser
 

@@ -16,7 +16,7 @@ import json
 import math
 import re
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +29,7 @@ from predcomp.control.compensator import (
 )
 from predcomp.control.mpc import MpcConfig
 from predcomp.control.qp import QP_SOLVERS
+from predcomp.control.settings import NO_SETTINGS, ControllerSettings, default_settings, load_settings
 from predcomp.errors import ScenarioError, UsageError
 from predcomp.tomlcheck import REQUIRED as _REQUIRED
 from predcomp.tomlcheck import Table, candidate_paths, did_you_mean, read_toml_file
@@ -175,6 +176,10 @@ class Scenario:
     sumo: SumoSpec = field(default_factory=lambda: SumoSpec(0.5))
     # [sweep]: (dotted key, values) pairs a batch expands into runs (predcomp.experiments.batch)
     sweep: tuple[tuple[str, tuple], ...] = ()
+    # the controller settings file in force (`predcomp.control.settings`; None: the built-in
+    # defaults) and the dotted [mpc] / [compensator] keys the file sets itself, which win over it
+    settings: ControllerSettings | None = None
+    explicit: frozenset[str] = frozenset()
 
     @property
     def steps(self) -> int:
@@ -612,6 +617,7 @@ def _parse(source: Path, data: dict, problems: list[str]) -> Scenario | None:
     resolution = sumo_t.number("lateral_resolution_m", 0.5, ge=0.0, le=10.0)
     sumo_t.finish()
     sweep = _read_sweep(top, source, data)
+    settings = _read_settings(top, source)
     top.finish()
     if problems or net_file is None or mpc is None:
         return None
@@ -622,7 +628,55 @@ def _parse(source: Path, data: dict, problems: list[str]) -> Scenario | None:
         estimator=estimator,
         compensator=compensator, traffic=traffic,
         sumo=SumoSpec(resolution if resolution > 0 else None), sweep=sweep,
+        settings=settings, explicit=explicit_keys(data),
     )
+
+
+def explicit_keys(data: dict) -> frozenset[str]:
+    """The dotted ``[mpc]`` / ``[compensator]`` keys a scenario's TOML ``data`` sets (they win
+    over the settings file)."""
+    keys = set()
+    for table in ("mpc", "compensator"):
+        raw = data.get(table)
+        if isinstance(raw, dict):
+            keys |= {f"{table}.{k}" for k, v in raw.items() if not isinstance(v, dict)}
+    return frozenset(keys)
+
+
+def _read_settings(top: Table, source: Path) -> ControllerSettings | None:
+    """The top-level ``settings`` key: a settings file (relative to the scenario file, then to
+    the repository root), ``"none"`` for the built-in defaults; without it the shipped file."""
+    raw = top.string("settings", None, optional=True)
+    if raw is None:
+        return default_settings()
+    if raw == NO_SETTINGS:
+        return None
+    path, tried = _resolve_file(raw, source)
+    if path is None:
+        top.problem(_not_found(tried), "settings")
+        return None
+    try:
+        return load_settings(path)
+    except ScenarioError as exc:
+        for p in exc.problems:
+            top.problem(p, "settings")
+        return None
+
+
+def with_settings(sc: Scenario, path: str | Path | None) -> Scenario:
+    """``sc`` with the settings file ``path`` in force (``--settings``; ``"none"``: the built-in
+    defaults); ``path`` None keeps the scenario's.
+
+    Raises
+    ------
+    ScenarioError
+        If the file does not load.
+    """
+    if path is None:
+        return sc
+    if str(path) == NO_SETTINGS:
+        return replace(sc, settings=None)
+    return replace(sc, settings=load_settings(path))
 
 
 # Keys a [sweep] may not vary: the run's name, and the seed (a batch's --seeds axis).

@@ -128,6 +128,8 @@ def run_id_of(spec: dict) -> str:
 
 def _files_of(sc: Scenario, cache: dict[Path, str]) -> dict[str, str]:
     files = {"net": _sha256_file(sc.net_file, cache)}
+    if sc.settings is not None and sc.settings.source is not None:  # editing the settings reruns
+        files["settings"] = _sha256_file(sc.settings.source, cache)
     if sc.sumocfg is not None:
         files["sumocfg"] = _sha256_file(sc.sumocfg, cache)
     if sc.estimator.model_file is not None:
@@ -184,7 +186,7 @@ def _load_models(model_files: Sequence[str]) -> tuple[dict[str, object], list[st
 
 def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = None,
                contexts: Sequence[str] | None = None, seeds: Sequence[int] | None = None,
-               models: Sequence[str | Path] = ()) -> BatchPlan:
+               models: Sequence[str | Path] = (), settings: str | Path | None = None) -> BatchPlan:
     """Expand scenario files into the batch's runs.
 
     Parameters
@@ -202,6 +204,10 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
         Estimator model files for the compensated controllers (``predcomp train``);
         without them a compensated controller uses the scenario's ``[estimator]
         model_file``.
+    settings
+        A controller settings file (``--settings``; ``"none"``: the built-in defaults) in
+        force in every run instead of the scenario's ``settings`` (or the shipped file);
+        its sha256 is part of each run's spec.
 
     Returns
     -------
@@ -221,7 +227,9 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
     model_files = tuple(str(Path(m).resolve()) for m in models)
     problems = [f"--model: file not found: {m}" for m in model_files if not Path(m).is_file()]
     models_by_path, model_problems = _load_models([m for m in model_files if Path(m).is_file()])
-    kinds = {m.kind for m in models_by_path.values()}
+    from predcomp.learning.estimators import role_of
+
+    kinds = {m.kind for m in models_by_path.values()} | {role_of(m) for m in models_by_path.values()}
     problems += model_problems
     requested = controllers
     controllers = _parse_names(controllers, default_controllers("elm" in kinds))
@@ -243,6 +251,11 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
             problems.append(f"--seeds: repeated seeds in {list(seed_list)}")
     if problems:
         raise UsageError("\n".join(problems))
+    settings_value = None
+    if settings is not None:
+        from predcomp.control.settings import NO_SETTINGS, load_settings
+
+        settings_value = NO_SETTINGS if str(settings) == NO_SETTINGS else str(load_settings(settings).source)
     scenarios = load_scenarios(list(paths))
     if not scenarios:
         raise UsageError("no scenarios to run")
@@ -272,6 +285,8 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
         data = tomllib.loads(sc.source.read_text(encoding="utf-8"))
         base = {k: v for k, v in data.items() if k != "sweep"}
         base["name"] = sc.name
+        if settings_value is not None:
+            base["settings"] = settings_value
         keys = [k for k, _ in sc.sweep]
         sweep_keys += [k for k in keys if k not in sweep_keys]
         for values in itertools.product(*(vals for _, vals in sc.sweep)):

@@ -24,11 +24,15 @@ from predcomp.errors import UsageError
 from predcomp.experiments import report_figures as figures
 from predcomp.experiments.results import write_atomic
 from predcomp.experiments.stats import (
+    ALPHA,
+    HARM_CM,
     HARM_PCT,
+    OSCILLATION_RATIO,
     PERCENT_FLOOR_M,
     bootstrap_ci,
     distinct_runs,
     paired_differences,
+    pooled_tests,
     summarise_pairs,
 )
 from predcomp.sim.records import COMPLETED
@@ -134,6 +138,8 @@ def _diff_cell(row: pd.Series) -> str:
     text = f"{_ci(row['median_diff_cm'], row['ci_low_cm'], row['ci_high_cm'])} cm"
     if np.isfinite(row["wilcoxon_p"]):
         text += f", {_p(row['wilcoxon_p'])}"
+        if row.get("min_p", 0.0) >= ALPHA:
+            text += f" (cannot reach {ALPHA:g}: smallest attainable {row['min_p']:.2g})"
     if np.isfinite(row["median_pct"]):
         text += f"; {_ci(row['median_pct'], row['pct_ci_low'], row['pct_ci_high'], 0)} %"
     return text + f" (n={int(row['compared'])})"
@@ -172,6 +178,69 @@ def _headline(df: pd.DataFrame, controllers: list[str]) -> list[str]:
                       "RMS lateral error of completed runs, cm: median [95 % CI]",
                       f"paired Δ RMS vs `{BASELINE}`: median [95 % CI], Wilcoxon; % above the floor",
                       "runs with ego collision"], rows)
+
+
+def _verdicts(by_cell: pd.DataFrame, pooled: pd.DataFrame, controllers: list[str]) -> list[str]:
+    """Per stack: cells better / equal / worse, oscillating cells, the road types' pooled
+    tests, and a paragraph in words."""
+    if by_cell.empty:
+        return []
+    rows, words = [], []
+    for c in controllers:
+        cells = by_cell[(by_cell["controller"] == c) & (by_cell["compared"] > 0)]
+        if c == BASELINE or cells.empty:
+            continue
+        n = cells["verdict"].value_counts()
+        osc = cells[cells["steer_rate_ratio"] >= OSCILLATION_RATIO]
+        pt = pooled[pooled["controller"] == c] if not pooled.empty else pooled
+        rt = {v: sorted(pt[pt["verdict"] == v]["road_type"]) for v in ("better", "worse", "equal")}
+        unreachable = sorted(pt[~pt["can_reach"]]["road_type"]) if len(pt) else []
+        rows.append([f"`{c}`", str(int(n.get("better", 0))), str(int(n.get("equal", 0))),
+                     str(int(n.get("worse", 0))), str(len(osc)),
+                     ", ".join(rt["better"]) or "–", ", ".join(rt["worse"]) or "–"])
+        sentence = (f"`{c}` is better than `{BASELINE}` in {int(n.get('better', 0))} of {len(cells)} road type × "
+                    f"context cells, equal in {int(n.get('equal', 0))} and worse in {int(n.get('worse', 0))}")
+        if len(pt):
+            sentence += (f"; pooled over each road type's contexts it is better on "
+                         f"{len(rt['better'])} of {len(pt)} road types "
+                         f"({', '.join(rt['better']) or 'none'}) and worse on {len(rt['worse'])} "
+                         f"({', '.join(rt['worse']) or 'none'})")
+        sentence += "."
+        if len(osc):
+            sentence += (f" Its steering oscillates (steering-rate RMS ≥ {OSCILLATION_RATIO:g}× `{BASELINE}`'s) "
+                         f"in {len(osc)} cell(s): " + ", ".join(f"{r.road_type} {r.context}"
+                                                              for r in osc.itertuples()) + ".")
+        if unreachable:
+            sentence += (f" On {', '.join(unreachable)} too few pairs differ for a test at {ALPHA:g}.")
+        words.append(sentence)
+    if not rows:
+        return []
+    return [*_md_table(["stack", f"cells better than `{BASELINE}`", "equal", "worse", "oscillating cells",
+                        "road types better (pooled test)", "road types worse (pooled test)"], rows), "",
+            " ".join(words), ""]
+
+
+def _pooled_table(pooled: pd.DataFrame, road_types: list[str], controllers: list[str]) -> list[str]:
+    """Road type × stack: the pooled paired test over the road type's contexts."""
+    if pooled.empty:
+        return ["No pairs to test."]
+    stacks = [c for c in controllers if c != BASELINE and c in set(pooled["controller"])]
+    rows = []
+    for rt in road_types:
+        cells = [rt]
+        for c in stacks:
+            r = pooled[(pooled["road_type"] == rt) & (pooled["controller"] == c)]
+            if not len(r) or r.iloc[0]["pairs"] == 0:
+                cells.append("–")
+                continue
+            r = r.iloc[0]
+            text = f"{_ci(r['median_pct'], r['pct_ci_low'], r['pct_ci_high'], 0)} %, {_p(r['p'])}"
+            text += f" (n={int(r['pairs'])}, smallest attainable p {r['min_p']:.2g})"
+            if not r["can_reach"]:
+                text += f" cannot reach {ALPHA:g}"
+            cells.append(text + {"worse": " **worse**", "better": " better"}.get(r["verdict"], ""))
+        rows.append(cells)
+    return _md_table(["road type"] + [f"`{c}` vs `{BASELINE}`" for c in stacks], rows)
 
 
 def _cells(df: pd.DataFrame, road_type: str, sweep: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -217,9 +286,22 @@ def _road_type_table(df: pd.DataFrame, road_type: str, controllers: list[str], s
     return _md_table(header, rows)
 
 
+def _flags(r: pd.Series) -> str:
+    """The verdict and findings of one cell of the no-harm table."""
+    text = {"worse": " **worse**", "better": " better", "equal": ""}.get(r.get("verdict", ""), "")
+    ratio = r.get("steer_rate_ratio", math.nan)
+    if np.isfinite(ratio) and ratio >= OSCILLATION_RATIO:
+        text += f" **oscillates** (steering rate ×{ratio:.1f})"
+    if r.get("deterministic", False):
+        text += " (every seed the same run)"
+    if r.get("never_started", 0):
+        text += f" ({int(r['never_started'])} without the manoeuvre, not compared)"
+    return text
+
+
 def _no_harm_table(by_cell: pd.DataFrame, road_types: list[str], controllers: list[str]) -> list[str]:
     """Road type × context: each compensated stack's median change (%) with its CI, flagged
-    where worse than `stats.HARM_PCT`; in cm where the baseline is below the floor.
+    by `stats.verdict` and for oscillation; in cm where the baseline is below the floor.
     ``by_cell``: the paired summary per road type × context × controller
     (`predcomp.experiments.report_figures.paired_summary`, which the dot plot draws too)."""
     stacks = [c for c in controllers if c.startswith(f"{BASELINE}+")]
@@ -238,11 +320,10 @@ def _no_harm_table(by_cell: pd.DataFrame, road_types: list[str], controllers: li
                 r = r.iloc[0]
                 if np.isfinite(r["median_pct"]):
                     text = f"{_ci(r['median_pct'], r['pct_ci_low'], r['pct_ci_high'], 0)} %"
-                    if r["median_pct"] > HARM_PCT:
-                        text += " **worse**"
                 else:
-                    text = f"{_ci(r['median_diff_cm'], r['ci_low_cm'], r['ci_high_cm'], 2)} cm (below floor)"
-                cells.append(text + f" (n={int(r['compared'])})")
+                    text = (f"{_ci(r['median_diff_cm'], r['ci_low_cm'], r['ci_high_cm'], 2)} cm on "
+                            f"{100 * r['baseline_median_m']:.1f} cm (below floor)")
+                cells.append(text + _flags(r) + f" (n={int(r['compared'])})")
             rows.append(cells)
     return _md_table(["road type", "context"] + [f"`{c}` change vs `{BASELINE}`" for c in stacks], rows)
 
@@ -296,7 +377,8 @@ def write_report(out_dir: Path) -> Path:
         "Outcomes: " + ", ".join(f"{s} {n}" for s, n in statuses.items()) + ".", "",
         "## How to read this", "",
         "- **Lateral error**: the distance of the car's centre of gravity from the reference path, "
-        "left positive. *RMS* is over the whole run, in centimetres.",
+        "left positive. *RMS* in every table is `rms_lat_err_m`, over the whole run, in centimetres "
+        "(not the manoeuvre window's `maneuver_rms_lat_err_m` that `predcomp reproduce` reports).",
         f"- **Paired difference vs `{BASELINE}`** (Δ): a controller's RMS error minus `{BASELINE}`'s on the "
         "same scenario, context and seed, in cm (negative = better than the plain MPC with its "
         "deliberately mismatched model). Cells give the median over the pairs with a bootstrap "
@@ -321,6 +403,32 @@ def write_report(out_dir: Path) -> Path:
         *_headline(df, controllers), "",
     ]
     by_cell = figures.paired_summary(df)  # the no-harm table's and the dot plot's statistics
+    pairs_all = paired_differences(df) if BASELINE in set(df["controller"]) else pd.DataFrame()
+    pooled = pooled_tests(pairs_all, ["road_type", "controller"]) if len(pairs_all) else pd.DataFrame()
+    never = pairs_all[pairs_all["maneuver_never_started"] & (pairs_all["duplicate_of"] == "")] if len(
+        pairs_all) else pairs_all
+    lines += ["### Verdicts", "",
+              f"A cell (road type × context) is **worse** where the median paired change of "
+              f"`rms_lat_err_m` is more than max({HARM_PCT:g} % of `{BASELINE}`'s median, {HARM_CM:g} cm) "
+              f"and its 95 % CI excludes 0, **better** where it is that far below with the CI below 0, "
+              f"else equal. Where every seed gave the same run (free flow is deterministic), the one "
+              f"difference is exact and stands for its CI. Each road type is also tested as a whole: "
+              f"the two-sided Wilcoxon signed-rank test on the relative paired changes of all its "
+              f"contexts' distinct pairs (each pair against its own `{BASELINE}` run, so contexts are "
+              f"compared within themselves; worse / better where p < {ALPHA:g} and the median change "
+              f"exceeds {HARM_PCT:g} %). A single cell's test of n pairs cannot give p below 2/2^n "
+              f"(0.25 for 3 seeds); the tables say so where that is above {ALPHA:g}. Steering "
+              f"**oscillates** where the median ratio of the stack's `rms_steer_rate_radps` to "
+              f"`{BASELINE}`'s on the same runs is at least {OSCILLATION_RATIO:g}; each run's "
+              f"`post_maneuver_steer_p2p_rad` (peak to peak after the manoeuvre) is in metrics.csv.",
+              "", *_verdicts(by_cell, pooled, controllers),
+              "#### Per road type, all contexts pooled", "", *_pooled_table(pooled, road_types, controllers), ""]
+    if len(never):
+        lines += [f"{len(never)} distinct pair(s) include a run whose scripted manoeuvre never started "
+                  f"(`maneuver_started` false: postponed by traffic to the end, or not reached): they are "
+                  f"counted in the outcomes and left out of every comparison: "
+                  + ", ".join(f"{k[0]} {k[1]} ×{n}" for k, n in
+                              never.groupby(["scenario", "context"]).size().items()) + ".", ""]
     lines += figures.dot_plots(out_dir, df, road_types, contexts, controllers, summary=by_cell)
     lines += figures.along_path(out_dir, df, _ordered(df["scenario"], ()), contexts, controllers, sweep)
     lines += ["## Per road type and context", "",
@@ -330,9 +438,10 @@ def write_report(out_dir: Path) -> Path:
     for rt in road_types:
         lines += [f"### {rt}", "", *_road_type_table(df, rt, controllers, sweep), ""]
     lines += ["## No harm", "",
-              f"Each compensated stack's median RMS change against `{BASELINE}` per road type and "
-              f"context, with its 95 % CI; **worse** marks a median more than {HARM_PCT:g} % worse. "
-              f"Where `{BASELINE}`'s median is below {100 * PERCENT_FLOOR_M:g} cm the change is in cm.",
+              f"Each compensated stack's median change of `rms_lat_err_m` against `{BASELINE}` per road "
+              f"type and context, with its 95 % CI and the verdict of *Verdicts* (**worse**: more than "
+              f"max({HARM_PCT:g} %, {HARM_CM:g} cm) worse with the CI above 0). Where `{BASELINE}`'s "
+              f"median is below {100 * PERCENT_FLOOR_M:g} cm the change is in cm, beside that median.",
               "", *_no_harm_table(by_cell, road_types, controllers), ""]
     lines += ["## Outcomes and safety per context", "", *_safety_table(df, contexts), ""]
     estimate_lines = figures.estimate_section(out_dir, df, controllers)

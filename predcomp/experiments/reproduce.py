@@ -112,6 +112,8 @@ class ReproduceSettings:
         separately for the mismatched MPC and ``mpc-ideal``; False keeps each scenario's.
     tuning_grid
         The grid searched (None: `predcomp.experiments.tuning.GRID`).
+    settings_file
+        A settings file (`predcomp.control.settings`) whose values replace the tuning.
     """
 
     training: tuple[Path, ...] = (TRAINING_DIR,)
@@ -128,6 +130,7 @@ class ReproduceSettings:
     workers: int = 2
     tune_mpc: bool = True
     tuning_grid: dict | None = None
+    settings_file: Path | None = None
 
 
 def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress=None) -> dict:
@@ -168,24 +171,35 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     def for_controller(sc: Scenario, ctrl: str) -> Scenario:
         return tuning.with_mpc(sc, chosen["mpc-ideal"]) if ctrl == "mpc-ideal" else sc
 
-    raw_training = load_scenarios(list(s.training))
-    raw_tests = {prefix: load_scenario(path) for prefix, path in s.tests}
+    # the chain chooses (or reads from ``s.settings_file``) its own settings and applies them
+    # itself: no settings file is in force in its runs
+    raw_training = [dataclasses.replace(sc, settings=None) for sc in load_scenarios(list(s.training))]
+    raw_tests = {prefix: dataclasses.replace(load_scenario(path), settings=None) for prefix, path in s.tests}
     names = {sc.name for sc in raw_training}
     leaked = [sc.name for sc in raw_tests.values() if sc.name in names]
     if leaked:
         raise UsageError(f"test scenario(s) {', '.join(leaked)} are also training scenarios")
-    tuning_table = pd.DataFrame()
-    if s.tune_mpc:
-        tuning_table, tuned = tuning.tune(raw_training, s.workers, s.tuning_grid, say)
-        chosen.update(tuned)
-        for family, overrides in tuned.items():
+    tuning_table = compensation_table = pd.DataFrame()
+    if s.settings_file is not None:  # the settings of a file instead of tuning
+        from predcomp.control.settings import load_settings
+
+        given = load_settings(s.settings_file)
+        chosen.update({f: given.family(f) for f in chosen})
+        if compensation is not None:
+            compensation.update({k: v for name, values in given.stacks for k, v in values})
+        say(f"settings: {s.settings_file}")
+    elif s.tune_mpc:  # the first step: `predcomp tune`'s
+        tuned_settings, tuning_table, compensation_table = tuning.tune_settings(
+            raw_training, s.workers, s.tuning_grid, say)
+        chosen.update({f: tuned_settings.family(f) for f in chosen})
+        if compensation is not None:
+            compensation.update({k: v for name, values in tuned_settings.stacks for k, v in values})
+        else:
+            compensation_table = pd.DataFrame()
+        for family, overrides in chosen.items():
             say(f"tune: {family} takes {', '.join(f'{k} = {v:g}' for k, v in overrides.items()) or 'its defaults'}")
-    compensation_table = pd.DataFrame()
-    if s.tune_mpc and compensation is not None:
-        compensation_table, picked = tuning.select_compensation([with_spec(sc) for sc in raw_training],
-                                                                s.workers, say)
-        compensation.update(picked)
-        say(f"tune: compensation takes {', '.join(f'{k} = {v:g}' for k, v in picked.items())}")
+        if compensation is not None:
+            say(f"tune: compensation takes {', '.join(f'{k} = {v:g}' for k, v in compensation.items() if isinstance(v, float))}")
     training = [with_spec(sc) for sc in raw_training]
     tests = {prefix: with_spec(sc) for prefix, sc in raw_tests.items()}
     say(f"collect: {len(training)} training scenarios with mpc")

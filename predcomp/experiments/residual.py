@@ -43,7 +43,9 @@ def fit(table: pd.DataFrame, train_settings):
     """The residual ELM fitted on ``table`` (hyper-parameters chosen on whole-run folds)."""
     from predcomp.learning.training import fit_final
 
-    return fit_final(table, settings_for(train_settings), kinds=("elm",))["elm"].model
+    model = fit_final(table, settings_for(train_settings), kinds=("elm",))["elm"].model
+    # saved, the file says which stack's estimator it is (`predcomp.learning.estimators.role_of`)
+    return dataclasses.replace(model, meta={**model.meta, "role": KIND})
 
 
 def dagger(training: list[Scenario], mpc_table: pd.DataFrame, train_settings,

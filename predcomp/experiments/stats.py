@@ -37,8 +37,15 @@ BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0
 #: Fewest pairs a confidence interval / test is computed from.
 MIN_PAIRS = 3
-#: Worse than this median change (percent) flags a stack in the no-harm table.
+#: A cell's verdict (`verdict`): worse (better) where the median paired change is above
+#: (below minus) max(HARM_PCT % of the baseline's median, HARM_CM) and its CI excludes 0.
 HARM_PCT = 2.0
+HARM_CM = 0.2
+#: Significance level of the tests the report states.
+ALPHA = 0.05
+#: A stack oscillates where its median steering-rate RMS is this multiple of the baseline's
+#: on the same runs (`summarise_pairs` ``steer_rate_ratio``).
+OSCILLATION_RATIO = 2.0
 
 
 def _setup_key(df: pd.DataFrame) -> list[str]:
@@ -92,11 +99,52 @@ def paired_differences(df: pd.DataFrame, metric: str = "rms_lat_err_m",
         columns={metric: "baseline", "status": "baseline_status"})
     other = marked[marked["controller"] != baseline][key + ["controller", metric, "status", "duplicate_of"]].rename(
         columns={metric: "value"})
+    extra = [c for c in ("rms_steer_rate_radps", "maneuver_started") if c in marked.columns]
+    base = base.join(marked.loc[base.index, extra].add_prefix("baseline_"))
+    other = other.join(marked.loc[other.index, extra])
     pairs = other.merge(base, on=key, how="inner")
     pairs["diff_cm"] = 100.0 * (pairs["value"] - pairs["baseline"])
     pairs["pct"] = 100.0 * (pairs["value"] - pairs["baseline"]) / pairs["baseline"]
     pairs["both_completed"] = (pairs["status"] == COMPLETED) & (pairs["baseline_status"] == COMPLETED)
+    # a run whose scripted manoeuvre never started tracked another task: counted, not compared
+    never = pd.Series(False, index=pairs.index)
+    if "maneuver_started" in pairs:
+        never = _is_false(pairs["maneuver_started"]) | _is_false(pairs["baseline_maneuver_started"])
+    pairs["maneuver_never_started"] = never
+    pairs["comparable"] = pairs["both_completed"] & ~never
+    if "rms_steer_rate_radps" in pairs:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pairs["steer_rate_ratio"] = (pairs["rms_steer_rate_radps"].astype(float)
+                                         / pairs["baseline_rms_steer_rate_radps"].astype(float))
+    else:
+        pairs["steer_rate_ratio"] = math.nan
     return pairs
+
+
+def _is_false(values: pd.Series) -> pd.Series:
+    """True where a metrics.csv boolean column says False (it reads back as bool or text)."""
+    return values.map(lambda v: v is False or v is np.False_ or str(v).strip().lower() == "false")
+
+
+def min_attainable_p(n: int) -> float:
+    """The smallest two-sided p a signed-rank (or sign-flip) test of ``n`` non-zero paired
+    differences can give: all of one sign, 2 / 2^n (NaN for n = 0)."""
+    return 2.0 ** (1 - n) if n > 0 else math.nan
+
+
+def verdict(median_cm: float, ci_low_cm: float, ci_high_cm: float, baseline_median_m: float) -> str:
+    """``"worse"`` / ``"better"`` where the median paired change exceeds max(`HARM_PCT` % of the
+    baseline's median, `HARM_CM`) and its confidence interval excludes 0, else ``"equal"``
+    (no difference shown); ``""`` without a median."""
+    if not math.isfinite(median_cm):
+        return ""
+    floor_cm = max(HARM_PCT / 100.0 * 100.0 * baseline_median_m, HARM_CM) if math.isfinite(
+        baseline_median_m) else HARM_CM
+    if median_cm > floor_cm and ci_low_cm > 0.0:
+        return "worse"
+    if median_cm < -floor_cm and ci_high_cm < 0.0:
+        return "better"
+    return "equal"
 
 
 def bootstrap_ci(values: Sequence[float], statistic=np.median) -> tuple[float, float]:
@@ -146,9 +194,15 @@ def summarise_pairs(pairs: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
     for key, g in pairs.groupby(list(by), sort=False, dropna=False):
         key = key if isinstance(key, tuple) else (key,)
         distinct = g[g["duplicate_of"] == ""]
-        both = distinct[distinct["both_completed"]]
+        comparable = distinct["comparable"] if "comparable" in distinct else distinct["both_completed"]
+        both = distinct[comparable]
         d = both["diff_cm"].to_numpy(dtype=float)
         lo, hi = bootstrap_ci(d)
+        # every seed gave the same run (free flow is deterministic): the one difference is
+        # exact, there is no seed-to-seed spread to put an interval on
+        deterministic = len(both) == 1 and len(g) > len(distinct)
+        if deterministic:
+            lo = hi = float(d[0])
         base_med = float(both["baseline"].median()) if len(both) else math.nan
         pct_ok = math.isfinite(base_med) and base_med >= PERCENT_FLOOR_M
         p = both["pct"].to_numpy(dtype=float)
@@ -159,5 +213,47 @@ def summarise_pairs(pairs: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
                      "ci_low_cm": lo, "ci_high_cm": hi, "wilcoxon_p": wilcoxon_p(d),
                      "baseline_median_m": base_med,
                      "median_pct": float(np.median(p)) if pct_ok and p.size else math.nan,
-                     "pct_ci_low": plo, "pct_ci_high": phi})
+                     "pct_ci_low": plo, "pct_ci_high": phi,
+                     "min_p": min_attainable_p(int(np.count_nonzero(d[np.isfinite(d)]))),
+                     "deterministic": deterministic,
+                     "never_started": int(distinct["maneuver_never_started"].sum())
+                     if "maneuver_never_started" in distinct else 0,
+                     "steer_rate_ratio": float(np.nanmedian(both["steer_rate_ratio"].to_numpy(dtype=float)))
+                     if "steer_rate_ratio" in both and np.isfinite(both["steer_rate_ratio"].to_numpy(
+                         dtype=float)).any() else math.nan,
+                     "verdict": verdict(float(np.median(d)) if d.size else math.nan, lo, hi, base_med)})
+    return pd.DataFrame(rows)
+
+
+def pooled_tests(pairs: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
+    """Per group of ``by`` (a road type and controller): one paired test over all its
+    contexts' comparable, distinct pairs.
+
+    The differences are relative to each pair's baseline (``pct``), so contexts with larger
+    errors do not outweigh the others (a stratified comparison: every pair against its own
+    baseline), and tested with the two-sided Wilcoxon signed-rank test (exact up to 50
+    non-zero differences). Columns: ``pairs``, ``nonzero``, ``median_pct`` with its bootstrap
+    ``pct_ci_low`` / ``pct_ci_high``, ``p``, ``min_p`` (the smallest p these pairs can give,
+    `min_attainable_p`), ``can_reach`` (``min_p < ALPHA``) and ``verdict`` (``worse`` /
+    ``better`` where p < `ALPHA` and the median change is over `HARM_PCT` %, else ``equal``).
+    """
+    rows = []
+    for key, g in pairs.groupby(list(by), sort=False, dropna=False):
+        key = key if isinstance(key, tuple) else (key,)
+        comparable = g["comparable"] if "comparable" in g else g["both_completed"]
+        both = g[(g["duplicate_of"] == "") & comparable]
+        rel = both["pct"].to_numpy(dtype=float)
+        rel = rel[np.isfinite(rel)]
+        nonzero = int(np.count_nonzero(rel))
+        lo, hi = bootstrap_ci(rel)
+        p = wilcoxon_p(rel)
+        med = float(np.median(rel)) if rel.size else math.nan
+        v = ""
+        if math.isfinite(med):
+            v = "equal"
+            if math.isfinite(p) and p < ALPHA and abs(med) > HARM_PCT:
+                v = "worse" if med > 0 else "better"
+        rows.append({**dict(zip(by, key)), "pairs": int(rel.size), "nonzero": nonzero, "median_pct": med,
+                     "pct_ci_low": lo, "pct_ci_high": hi, "p": p, "min_p": min_attainable_p(nonzero),
+                     "can_reach": bool(min_attainable_p(nonzero) < ALPHA), "verdict": v})
     return pd.DataFrame(rows)

@@ -74,9 +74,8 @@ def tune(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | No
     tasks.sort(key=lambda t: -t[3].duration_s)
     say(f"tune: {len(combos)} MPC settings x {len(training)} training runs x {len(FAMILIES)} models")
     rows = pd.DataFrame(map_tasks(run_task, tasks, workers, say, "tune"))
-    out, chosen = [], {}
+    out = []
     for family in FAMILIES:
-        best, best_cost = None, math.inf
         for i, combo in enumerate(combos):
             part = rows[rows["condition"] == f"{family}|{i}"]
             unstable = int((~part["stable"].astype(bool)).sum())
@@ -85,10 +84,76 @@ def tune(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | No
             out.append({"family": family, **combo, "gmean_rms_lat_err_m": gmean,
                         "mean_rms_lat_err_m": float(rms.mean()), "max_rms_lat_err_m": float(rms.max()),
                         "unstable_runs": unstable})
-            if unstable == 0 and gmean < best_cost:
-                best, best_cost = combo, gmean
+    table = pd.DataFrame(out)
+    return table, choose_mpc(table, keys)
+
+
+def choose_mpc(table: pd.DataFrame, keys: list[str] | None = None) -> dict[str, dict]:
+    """Per family, the setting of ``table`` (`tune`'s) with the smallest geometric mean RMS
+    among those with no unstable run (the first of equals, in the table's order)."""
+    keys = keys or list(GRID)
+    chosen: dict[str, dict] = {}
+    for family in FAMILIES:
+        best, best_cost = None, math.inf
+        part = table[table["family"] == family]
+        for i in range(len(part)):
+            cost = float(part["gmean_rms_lat_err_m"].iloc[i])
+            if int(part["unstable_runs"].iloc[i]) == 0 and cost < best_cost:
+                best = {k: (int(part[k].iloc[i]) if part[k].dtype.kind in "iu" else float(part[k].iloc[i]))
+                        for k in keys}
+                best_cost = cost
         chosen[family] = best or {}
-    return pd.DataFrame(out), chosen
+    return chosen
+
+
+def choose_compensation(table: pd.DataFrame) -> dict:
+    """Per compensation setting, the value of ``table`` (`select_compensation`'s) with the
+    smallest mean RMS among those with no unstable run."""
+    chosen: dict = {}
+    for key in dict.fromkeys(table["setting"]) if not table.empty else ():
+        ok = table[(table["setting"] == key) & (table["unstable_runs"] == 0)]
+        if not ok.empty:
+            chosen[key] = float(ok.loc[ok["mean_rms_lat_err_m"].idxmin(), "value"])
+    return chosen
+
+
+def settings_from(mpc_chosen: dict[str, dict], compensation: dict, limit_rad: float | None = None):
+    """The `predcomp.control.settings.ControllerSettings` of a tuning: each family's MPC
+    choice, and per compensated stack the chosen keys of its mode (feedforward: ``kp_scale``,
+    ``gate_onset`` and the feedforward ``limit_rad``; injection: ``injection_gain``,
+    ``injection_gate_onset``)."""
+    from predcomp.control.controllers import COMPENSATED
+    from predcomp.control.settings import MODE_KEYS, ControllerSettings
+
+    values = dict(compensation)
+    if limit_rad is not None:
+        values.setdefault("limit_rad", float(limit_rad))
+    stacks = {name: {k: values[k] for k in MODE_KEYS[mode] if k in values}
+              for name, (_, mode) in COMPENSATED.items()}
+    families = {f: {k: (int(v) if k == "horizon_steps" else float(v)) for k, v in c.items()}
+                for f, c in mpc_chosen.items() if c}
+    return ControllerSettings.build(families, {n: v for n, v in stacks.items() if v})
+
+
+def tune_settings(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | None = None,
+                  progress: Callable[[str], None] | None = None) -> tuple[object, pd.DataFrame, pd.DataFrame]:
+    """`predcomp tune`: the baselines (`tune`), then the compensation for the tuned MPC
+    (`select_compensation`), as settings.
+
+    The training scenarios run with their own values only (no settings file in force), so
+    the grid's values are what runs.
+
+    Returns
+    -------
+    settings, mpc_table, compensation_table
+    """
+    from predcomp.control.compensator import DEFAULT_LIMIT_RAD
+
+    training = [dataclasses.replace(sc, settings=None) for sc in training]
+    mpc_table, mpc_chosen = tune(training, workers, grid, progress)
+    tuned = [with_mpc(sc, mpc_chosen.get("mpc", {})) for sc in training]
+    comp_table, compensation = select_compensation(tuned, workers, progress)
+    return settings_from(mpc_chosen, compensation, DEFAULT_LIMIT_RAD), mpc_table, comp_table
 
 
 def markdown(table: pd.DataFrame, chosen: dict[str, dict], defaults: dict) -> list[str]:
@@ -147,10 +212,7 @@ def select_compensation(training: list[Scenario], workers: int = 2,
                         "mean_rms_lat_err_m": float(part["rms_lat_err_m"].mean()),
                         "unstable_runs": int((~part["stable"].astype(bool)).sum())})
         table = pd.DataFrame(out)
-        for key in dict.fromkeys(k for k, _, _ in grid):
-            ok = table[(table["setting"] == key) & (table["unstable_runs"] == 0)]
-            if not ok.empty:
-                chosen[key] = float(ok.loc[ok["mean_rms_lat_err_m"].idxmin(), "value"])
+        chosen.update(choose_compensation(table))
         tables.append(table)
     return pd.concat(tables, ignore_index=True), chosen
 
@@ -164,3 +226,49 @@ def compensation_markdown(table: pd.DataFrame, chosen: dict) -> list[str]:
         lines.append(f"| {r['setting']} | {r['value']:g} | {r['controller']} | {r['mean_rms_lat_err_m']:.4f} | "
                      f"{r['unstable_runs']} | {mark} |")
     return lines
+
+
+def settings_text(mpc_table: pd.DataFrame, compensation_table: pd.DataFrame, training: str,
+                  command: str) -> str:
+    """The settings file a tuning writes, from its two tables (as `write_tuned` records them):
+    the choices (`choose_mpc`, `choose_compensation`) serialised with a header naming the
+    command and the training scenarios."""
+    from predcomp.control.compensator import DEFAULT_LIMIT_RAD
+    from predcomp.control.settings import dumps
+
+    settings = settings_from(choose_mpc(mpc_table), choose_compensation(compensation_table), DEFAULT_LIMIT_RAD)
+    header = ["Controller settings chosen on the training scenarios only (`predcomp tune`).",
+              "families: the MPC's weights and horizon per controller family (`mpc`: the mismatched",
+              "MPC and every stack built on it); stacks: each compensated stack's gains and slip-gate",
+              "onsets, selected with the true error on the training double lane changes.",
+              "Regenerate with the command below; the tables it chose from are beside this file."]
+    return dumps(settings, header, {"written_by": command, "training": training})
+
+
+def write_tuned(out, training: list[Scenario], training_label: str, workers: int = 2,
+                progress: Callable[[str], None] | None = None) -> list:
+    """`predcomp tune`: tune on ``training``, write the settings file ``out`` and the tables
+    it chose from beside it (``<stem>-mpc_tuning.csv``, ``<stem>-compensation_tuning.csv``).
+
+    Returns
+    -------
+    list of Path
+        The files written (the tables first, the settings file last).
+    """
+    import io
+    from pathlib import Path
+
+    from predcomp.experiments.results import write_atomic
+
+    out = Path(out)
+    _, mpc_table, comp_table = tune_settings(training, workers, progress=progress)
+    stem = out.with_suffix("")
+    texts = {Path(f"{stem}-mpc_tuning.csv"): mpc_table.to_csv(index=False, float_format="%.6g"),
+             Path(f"{stem}-compensation_tuning.csv"): comp_table.to_csv(index=False, float_format="%.6g")}
+    for path, text in texts.items():
+        write_atomic(path, text)
+    # the choice from the tables as recorded, so the file is reproducible from them
+    recorded = [pd.read_csv(io.StringIO(text)) for text in texts.values()]
+    command = f"predcomp tune --out {out.as_posix()} --training {training_label}"
+    write_atomic(out, settings_text(*recorded, training_label, command))
+    return [*texts, out]

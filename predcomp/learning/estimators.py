@@ -343,7 +343,7 @@ def timed(fn, *args, **kwargs):
 
 
 def load_estimators(paths) -> dict[str, EstimatorModel]:
-    """Model files by kind (``--model FILE``, repeatable): one model per kind.
+    """Model files by the kind they serve (``--model FILE``, repeatable; `role_of`): one per kind.
 
     Raises
     ------
@@ -353,7 +353,14 @@ def load_estimators(paths) -> dict[str, EstimatorModel]:
     models: dict[str, EstimatorModel] = {}
     for path in paths or ():
         model = load_model(path)
-        if model.kind in models:
-            raise UsageError(f"--model: two {model.kind} models given ({path}); give one per kind")
-        models[model.kind] = model
+        kind = role_of(model)
+        if kind in models:
+            raise UsageError(f"--model: two {kind} models given ({path}); give one per kind")
+        models[kind] = model
     return models
+
+
+def role_of(model: EstimatorModel) -> str:
+    """The estimator kind a model serves: its ``meta["role"]`` when its training gave it one
+    (the residual stack's ELM: ``"elm-residual"``), else its own kind."""
+    return str(model.meta.get("role", model.kind))

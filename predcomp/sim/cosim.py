@@ -21,7 +21,7 @@ import pandas as pd
 from predcomp.errors import SumoError
 from predcomp.scenario import Scenario
 from predcomp.sim.driver import EgoDriver, make_driver
-from predcomp.sim.metrics import interaction_metrics, tracking_metrics
+from predcomp.sim.metrics import interaction_metrics, maneuver_window_metrics, tracking_metrics
 from predcomp.sim.records import COMPLETED, TRACE_COLUMNS, Outcome, ego_trace_sha256
 from predcomp.sim.session import EGO_ID, STALL_TIME_S, EgoSession, taken_over_driver
 
@@ -48,6 +48,16 @@ def _wait_for_take_over(sim, scenario: Scenario, controller: str,
         sim.step()
     raise _NoEgo(f"vehicle '{scenario.ego.take_over}' did not appear on the road within "
                  f"{scenario.duration_s:g} s")
+
+
+def maneuver_end_m(scenario: Scenario) -> float | None:
+    """The scripted manoeuvre's length (X at its end, from its start), m; None: lane keeping."""
+    from predcomp.road.reference import DoubleLaneChange
+
+    ref = scenario.reference
+    if ref.maneuver == "double_lane_change":
+        return DoubleLaneChange(0.0, ref.amplitude_scale).end_s_m
+    return ref.length_m if ref.maneuver == "lane_change" else None
 
 
 def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | None = None,
@@ -145,16 +155,21 @@ def run_scenario(scenario: Scenario, controller: str = "mpc", *, seed: int | Non
     counters = session.counters if session is not None else {
         "ego_collisions": 0, "teleports": 0, "sumo_collisions": 0}
     steps = max(len(trace), 1)
+    maneuver = session.driver.maneuver_outcome() if session is not None else (None, math.nan)
+    settings = getattr(session.driver, "settings_record", None) if session is not None else None
     metrics = {
         "status": outcome.status, "reason": outcome.reason, "scenario": scenario.name,
         "road_type": scenario.road_type, "controller": controller, "seed": seed,
         **tracking_metrics(trace, scenario.control_period_s, scenario.reference.station_x_m),
+        **maneuver_window_metrics(trace, scenario.control_period_s, maneuver_end_m(scenario)),
         **interaction_metrics(trace),
         "ego_trace_sha256": ego_trace_sha256(trace),
+        # the controller settings file in force and the values it gave (`predcomp.control.settings`)
+        **(settings or {"settings_file": "none", "settings_values": ""}),
         # the scripted manoeuvre in traffic: started how long after its schedule, s (NaN:
         # none or never), and whether it started at all (None: the scenario has none)
-        "maneuver_wait_s": session.driver.maneuver_wait_s if session is not None else math.nan,
-        "maneuver_started": session.driver.maneuver_started if session is not None else None,
+        "maneuver_wait_s": maneuver[1],
+        "maneuver_started": maneuver[0],
         "wall_s": wall_s,
         "realtime_factor": (len(trace) * scenario.control_period_s / wall_s) if wall_s > 0 else math.nan,
         "loop_realtime_factor": len(trace) * scenario.control_period_s / loop_s if loop_s > 0 else math.nan,

@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from predcomp.control.controllers import COMPENSATED, Controller, StepContext, make_controller
+from predcomp.control.settings import resolve as resolve_settings
 from predcomp.control.prediction_model import lateral_prediction_error_m, prediction_error
 from predcomp.learning.features import step_inputs
 from predcomp.road.course import Course, build_course, lanes_left_of
@@ -191,6 +192,17 @@ class EgoDriver:
         waited_from = self.time_s if self._waiting_since_s is None else self._waiting_since_s
         self.maneuver_wait_s, self.maneuver_started = self.time_s - waited_from, True
         logger.info("t=%.2f s: %s starts at s = %.0f m", self.time_s, type(m).__name__, start)
+
+    def maneuver_outcome(self) -> tuple[bool | None, float]:
+        """Whether the scripted manoeuvre started (None: the scenario has none) and how long
+        after its schedule, s (NaN when it never started: postponed to the end, or the run
+        ended before the ego reached it)."""
+        if self.maneuver_started is None:
+            return None, math.nan
+        m = self.course.scripted
+        started = bool(self.maneuver_started and self._pending is None and m is not None
+                       and self.course.base_s(self.s_m) >= m.start_s_m)
+        return started, (self.maneuver_wait_s if started else math.nan)
 
     def evading(self, base_s_m: float) -> bool:
         """True while a TTC-triggered (evasive) swerve is armed and fits the road here, or
@@ -464,15 +476,17 @@ def make_driver(scenario: Scenario, controller_name: str, *, route: tuple[str, .
 
         model = load_model(scenario.estimator.model_file, scenario.estimator.features)
         estimators = {model.kind: model}
+    mpc_config, compensator, settings_record = resolve_settings(
+        scenario.settings, controller_name, scenario.mpc, scenario.compensator, scenario.explicit)
     controller = make_controller(controller_name, bicycle_params(vehicle), scenario.mismatch,
-                                 scenario.mpc, estimators=estimators,
-                                 compensator=scenario.compensator)
+                                 mpc_config, estimators=estimators, compensator=compensator)
     driver = EgoDriver(course, vehicle, controller, scenario.mu, scenario.control_period_s,
-                       scenario.ego.speed_mps, start_base_s, scenario.mpc.horizon_steps,
+                       scenario.ego.speed_mps, start_base_s, mpc_config.horizon_steps,
                        overtake=OvertakePolicy() if scenario.ego.overtake else None,
                        home_lane=scenario.ego.start_lane if start_lane is None else start_lane,
                        gap_acceptance=scenario.reference.gap_acceptance,
                        trigger_ttc_s=scenario.reference.trigger_ttc_s)
+    driver.settings_record = settings_record
     if start_pose is not None and cg_xy is not None:
         driver.state = driver.plant.initial_state(cg_xy[0], cg_xy[1], start_pose[2], start_pose[3])
     net = read_net(scenario.net_file)

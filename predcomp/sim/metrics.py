@@ -2,7 +2,8 @@
 
 A pure function of the per-step trace table (the columns `predcomp run` writes to
 trace.csv), so metrics can be recomputed from files and never depend on live
-objects. Quantities are over the whole run unless named otherwise.
+objects. Quantities are over the whole run unless named otherwise: the manoeuvre
+window's carry ``maneuver_`` in their names, those after it ``post_maneuver_``.
 """
 
 from __future__ import annotations
@@ -96,6 +97,49 @@ def tracking_metrics(trace: pd.DataFrame, dt_s: float, station_x_m: float | None
         "max_sumo_pos_err_m": _max_abs(col["sumo_pos_err_m"]),
         "lane_changes": int((trace["lane_change_dir"] != 0).sum()),
     }
+
+
+def maneuver_window_metrics(trace: pd.DataFrame, dt_s: float, end_m: float | None) -> dict:
+    """Metrics over the scripted manoeuvre's window and after it, from the trace.
+
+    Parameters
+    ----------
+    trace
+        One row per control step with lat_err_m, steer_cmd_rad and maneuver_x_m (the
+        distance after the manoeuvre's start).
+    dt_s
+        Control period, s.
+    end_m
+        The manoeuvre's length (X at its end), m; None: the run has no manoeuvre.
+
+    Returns
+    -------
+    dict
+        ``maneuver_rms_lat_err_m`` and ``maneuver_max_abs_lat_err_m``: over X in [0, end]
+        (the window the paper and `predcomp reproduce` report), and the steering after it,
+        X > end: ``post_maneuver_steer_p2p_rad`` (peak to peak of the command) and
+        ``post_maneuver_rms_steer_rate_radps`` (a settled car steers little: large values
+        are an oscillation). NaN without a manoeuvre, or where the run never got there.
+    """
+    nan = math.nan
+    out = {"maneuver_rms_lat_err_m": nan, "maneuver_max_abs_lat_err_m": nan,
+           "post_maneuver_steer_p2p_rad": nan, "post_maneuver_rms_steer_rate_radps": nan}
+    if end_m is None or trace.empty:
+        return out
+    x = trace["maneuver_x_m"].to_numpy(dtype=float)
+    e = trace["lat_err_m"].to_numpy(dtype=float)
+    steer = trace["steer_cmd_rad"].to_numpy(dtype=float)
+    inside = np.isfinite(x) & (x >= 0.0) & (x <= end_m)
+    if inside.any():
+        out["maneuver_rms_lat_err_m"] = _rms(e[inside])
+        out["maneuver_max_abs_lat_err_m"] = _max_abs(e[inside])
+    after = np.isfinite(x) & (x > end_m) & np.isfinite(steer)
+    if after.sum() >= 2:
+        idx = np.flatnonzero(after)
+        out["post_maneuver_steer_p2p_rad"] = float(np.ptp(steer[idx]))
+        rate = np.diff(steer[idx]) / dt_s
+        out["post_maneuver_rms_steer_rate_radps"] = _rms(rate[np.diff(idx) == 1])
+    return out
 
 
 def _finite_min(values: np.ndarray, empty: float) -> float:
