@@ -482,6 +482,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Names the help texts list, written out so `predcomp --help` imports nothing heavy;
+#: `tests/test_readme_cli.py` checks them against the library's tables.
+CONTROLLER_NAMES = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", "mpc+elm", "mpc+bp", "mpc+linear",
+                    "mpc+elm-model", "mpc+linear-model", "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model")
+DEFAULT_CONTEXT_NAMES = ("free", "light", "dense", "lead_brake", "cut_in", "overtake", "evasive", "merge")
+FEATURE_SET_NAMES = ("paper", "invariant")
+EVALUATED_STACKS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-residual", "pure-pursuit", "stanley")
 SETTINGS_HELP = ("controller settings file (`predcomp tune` writes one; 'none': the built-in defaults; "
                  "default: the scenario's settings key, else the shipped settings/tuned.toml)")
 
@@ -503,8 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run scenarios in SUMO co-simulation, write trace.csv + metrics.json")
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario .toml files or folders")
     p.add_argument("--controller", action="append", metavar="NAME",
-                   help="controller stack (repeatable; default mpc): mpc, mpc-ideal, pure-pursuit, stanley, "
-                        "mpc+elm, mpc+bp, mpc+linear, mpc+elm-model, mpc+linear-model, mpc+oracle, mpc+oracle-model")
+                   help="controller stack (repeatable; default mpc): " + ", ".join(CONTROLLER_NAMES))
     p.add_argument("--model", action="append", metavar="FILE",
                    help="estimator model file from `predcomp train` (repeatable, one per kind; "
                         "default: the scenario's [estimator] model_file)")
@@ -528,17 +534,16 @@ def build_parser() -> argparse.ArgumentParser:
                               "lost_path, ...); error or worker_died for a run that raised or whose worker "
                               "process died (retried by a rerun); pending for a run not run yet (the batch "
                               "was interrupted or is still running: rerun the same command to resume). "
-                              "Progress: a bar on a terminal, otherwise a line every 10 runs (or 10 %%) on "
+                              "Progress: a bar on a terminal, otherwise a line every 10 runs (or 10 %) on "
                               "stderr. Dask's logs are shown from WARNING up, from INFO with -v.")
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO_OR_DIR", help="scenario .toml files or folders")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (rerun to resume)")
     p.add_argument("--controllers", action="append", metavar="A,B",
                    help="controller stacks (comma-separated, repeatable; default: mpc, mpc+elm or "
-                        "mpc-ideal, pure-pursuit, stanley)")
+                        "mpc-ideal, pure-pursuit, stanley): " + ", ".join(CONTROLLER_NAMES))
     p.add_argument("--contexts", action="append", metavar="A,B",
                    help="traffic contexts (comma-separated, repeatable, compose with '+'; default: "
-                        "free, light, dense, lead_brake, cut_in, overtake, merge; 'scenario' = the "
-                        "file's own traffic)")
+                        + ", ".join(DEFAULT_CONTEXT_NAMES) + "; 'scenario' = the file's own traffic)")
     p.add_argument("--seeds", action="append", metavar="1,2,5-7",
                    help="seeds of every run (default: each scenario's seed)")
     p.add_argument("--model", action="append", metavar="FILE",
@@ -577,8 +582,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "confidence interval, and per road type for a paired test)")
     p.add_argument("--controllers", action="append", metavar="A,B",
                    help="controller stacks (comma-separated, repeatable; default: "
-                        "mpc, mpc-ideal, mpc+elm, mpc+elm-residual, pure-pursuit, stanley); "
-                        "the models they need are trained first")
+                        + ", ".join(EVALUATED_STACKS) + "); the models they need are trained first")
     p.add_argument("--contexts", metavar="A,B",
                    help="traffic contexts (default: batch's default contexts)")
     settings_group = p.add_mutually_exclusive_group()
@@ -642,7 +646,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", metavar="DATA.csv", help="table written by `predcomp collect`")
     p.add_argument("--out", required=True, metavar="MODEL.npz",
                    help="ELM model file (BP and linear go beside it: <stem>-bp.npz, <stem>-linear.npz)")
-    p.add_argument("--features", choices=("paper", "invariant"), default="paper", help="feature set (default paper)")
+    p.add_argument("--features", choices=FEATURE_SET_NAMES, default="paper",
+                   help="feature set (default paper): " + ", ".join(FEATURE_SET_NAMES))
     p.add_argument("--hidden", type=_hidden, default="auto", metavar="N",
                    help="hidden nodes, or 'auto' to choose on validation (default auto; the paper: 55)")
     p.add_argument("--C", type=_positive, nargs="+", metavar="C",

@@ -117,7 +117,10 @@ def test_percentages_stop_at_the_floor_and_harm_is_flagged(synthetic):
     assert " %" not in free_row.split("|", 8)[-1]  # differences in cm only, no percentages
     no_harm = text.split("## No harm")[1].split("##")[0].splitlines()
     assert "(below floor)" in next(line for line in no_harm if "| motorway_straight | free |" in line)
-    assert "+3 % **worse**" in next(line for line in no_harm if "| rural_sbend | free |" in line)
+    # +3 % on both seeds, but 2 pairs give no confidence interval: not a verdict of worse
+    assert "+3 % (n=2)" in next(line for line in no_harm if "| rural_sbend | free |" in line)
+    assert "worse where the median paired change" not in text  # the rule is stated as a rule
+    assert "is **worse** where the median paired change" in text
 
 
 def test_estimate_r2_matches_a_hand_computation(synthetic):

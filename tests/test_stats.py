@@ -65,3 +65,47 @@ def test_bootstrap_interval_covers_the_median_and_needs_three_values():
     assert lo < np.median(v) < hi and hi - lo < 1.5
     assert all(math.isnan(x) for x in stats.bootstrap_ci([1.0, 2.0]))
     assert math.isnan(stats.wilcoxon_p([0.0, 0.0, 1.0, 2.0]))  # two non-zero differences only
+
+
+def test_verdict_flags_harm_in_cm_below_the_floor_and_percent_above_it():
+    from predcomp.experiments.stats import verdict
+
+    # below the 2 cm floor: +1.8 cm on 1.3 cm and +0.9 cm on 0.9 cm are worse (CI above 0)
+    assert verdict(1.8, 1.8, 1.8, 0.013) == "worse"
+    assert verdict(0.9, 0.5, 1.2, 0.009) == "worse"
+    assert verdict(0.15, 0.1, 0.2, 0.009) == "equal"  # under 0.2 cm
+    assert verdict(0.9, -0.1, 1.2, 0.009) == "equal"  # the CI includes 0
+    # above it: 2 % of the baseline's median
+    assert verdict(0.3, 0.25, 0.35, 0.10) == "worse" and verdict(0.15, 0.1, 0.2, 0.10) == "equal"
+    assert verdict(-0.5, -0.7, -0.3, 0.10) == "better"
+
+
+def test_pooled_road_type_test_can_reach_significance_where_a_cell_cannot():
+    from predcomp.experiments.stats import min_attainable_p, pooled_tests, summarise_pairs
+
+    rows = []
+    for ctx in ("free", "light", "dense", "cut_in"):
+        for seed, base in zip((1, 2, 3), (0.10, 0.11, 0.12)):
+            for ctrl, value in (("mpc", base), ("mpc+elm", base * (1.05 + 0.01 * seed))):
+                rows.append({"run_id": f"{ctx}{seed}{ctrl}", "scenario": "s", "road_type": "r",
+                             "controller": ctrl, "context": ctx, "seed": seed, "status": "completed",
+                             "rms_lat_err_m": value, "ego_trace_sha256": f"{ctx}{seed}{ctrl}",
+                             "maneuver_started": True, "rms_steer_rate_radps": 0.1})
+    df = pd.DataFrame(rows)
+    pairs = stats.paired_differences(df)
+    cells = summarise_pairs(pairs, ["road_type", "context", "controller"])
+    assert (cells["min_p"] == 0.25).all() and (cells["wilcoxon_p"] >= 0.25).all()
+    pooled = pooled_tests(pairs, ["road_type", "controller"]).iloc[0]
+    assert pooled["pairs"] == 12 and pooled["min_p"] == pytest.approx(min_attainable_p(12))
+    assert pooled["p"] < 0.05 and pooled["verdict"] == "worse" and pooled["can_reach"]
+
+
+def test_runs_without_their_manoeuvre_are_counted_not_compared():
+    from predcomp.experiments.stats import summarise_pairs
+
+    rows = [{"run_id": f"{c}{s}", "scenario": "s", "road_type": "r", "controller": c, "context": "dense",
+             "seed": s, "status": "completed", "rms_lat_err_m": 1e-6 if s == 1 else 0.1 + 0.01 * s,
+             "ego_trace_sha256": f"{c}{s}", "maneuver_started": s != 1}
+            for c in ("mpc", "mpc+elm") for s in (1, 2, 3, 4)]
+    cell = summarise_pairs(stats.paired_differences(pd.DataFrame(rows)), ["controller"]).iloc[0]
+    assert cell["never_started"] == 1 and cell["compared"] == 3
