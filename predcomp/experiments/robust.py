@@ -321,7 +321,7 @@ def markdown_table(robust: dict, conditions: tuple[Condition, ...],
                                                    "mpc+oracle")) -> str:
     """Conditions (rows) x controllers: the MPC's median RMS, then each stack's median RMS
     reduction [10th, 90th percentile] over the perturbed runs (+ = better)."""
-    lines = ["| condition | group | runs | `mpc` RMS, median [p10, p90] (m) | "
+    lines = ["| condition | group | runs | `mpc` RMS over the manoeuvre, median [p10, p90] (m) | "
              + " | ".join(f"`{c}` RMS reduction" for c in controllers) + " |",
              "|" + "---|" * (4 + len(controllers))]
     for c in conditions:

@@ -18,7 +18,7 @@ it lies inside. The figures:
   from a stepped sine sweep of 0.1-3 Hz at 80 km/h and 0.5 deg road-wheel
   amplitude (least-squares sine fits over whole periods).
 
-The ranges are the targets of issue 12 (the project's review of passenger cars):
+The ranges are the project's targets (its review of passenger cars):
 tyre peak 4-8 deg of slip, yaw response 0.15-0.35 s, peak a_y 0.8-1.0 g on mu = 1,
 understeer at 0.1-0.4 g 1.5-3 deg/g for a D-segment sedan and positive for the
 other passenger presets except the oversteer-prone one. Figures without an
@@ -38,7 +38,7 @@ from predcomp.vehicle.vehicles import GRAVITY_MPS2, VehicleParams, bicycle_param
 TEST_SPEED_MPS = 80.0 / 3.6  # ISO 7401 / ISO 4138 constant-speed tests
 CIRCLE_RADIUS_M = 100.0
 SWEEP_FREQS_HZ = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.4, 1.6, 1.8, 2.0, 2.5, 3.0)
-REVIEW_SOURCE = "issue 12 targets (typical passenger cars)"
+REVIEW_SOURCE = "predcomp's targets for typical passenger cars (ISO 4138 / 7401 figures of published cars)"
 
 # Understeer range (deg/g, 0.1-0.4 g) by preset; None: no requirement (named below).
 _UNDERSTEER_RANGE = {
