@@ -112,3 +112,22 @@ def test_interaction_metrics_from_hand_made_columns():
     assert m["max_decel_caused_mps2"] == 7.0 and m["emergency_brakes_caused"] == 1
     assert m["ego_conflicts"] == 3 and m["max_off_road_overhang_m"] == 0.16
     assert math.isnan(interaction_metrics(trace.iloc[:0])["traffic_limited_share"])
+
+
+def test_maneuver_window_metrics_have_names_of_their_own():
+    import numpy as np
+    import pandas as pd
+
+    from predcomp.sim.metrics import maneuver_window_metrics
+
+    x = np.arange(-20.0, 120.0, 1.0)  # the manoeuvre from X = 0 to 80 m, then 40 m after it
+    e = np.where((x >= 0) & (x <= 80), 0.1, 0.01)
+    steer = np.where(x > 80, 0.02 * np.sin(x), 0.0)  # oscillation after the manoeuvre
+    trace = pd.DataFrame({"maneuver_x_m": x, "lat_err_m": e, "steer_cmd_rad": steer})
+    m = maneuver_window_metrics(trace, 0.05, 80.0)
+    assert m["maneuver_rms_lat_err_m"] == pytest.approx(0.1) and m["maneuver_max_abs_lat_err_m"] == pytest.approx(0.1)
+    assert 0.035 < m["post_maneuver_steer_p2p_rad"] <= 0.04 and m["post_maneuver_rms_steer_rate_radps"] > 0.1
+    none = maneuver_window_metrics(trace, 0.05, None)
+    assert all(np.isnan(v) for v in none.values())
+    never = maneuver_window_metrics(trace.assign(maneuver_x_m=np.nan), 0.05, 80.0)
+    assert np.isnan(never["maneuver_rms_lat_err_m"])

@@ -235,7 +235,8 @@ def _pooled_table(pooled: pd.DataFrame, road_types: list[str], controllers: list
                 continue
             r = r.iloc[0]
             text = f"{_ci(r['median_pct'], r['pct_ci_low'], r['pct_ci_high'], 0)} %, {_p(r['p'])}"
-            text += f" (n={int(r['pairs'])}, smallest attainable p {r['min_p']:.2g})"
+            min_p = f"{r['min_p']:.2g}" if np.isfinite(r["min_p"]) else "– (no pair differs)"
+            text += f" (n={int(r['pairs'])}, smallest attainable p {min_p})"
             if not r["can_reach"]:
                 text += f" cannot reach {ALPHA:g}"
             cells.append(text + {"worse": " **worse**", "better": " better"}.get(r["verdict"], ""))
