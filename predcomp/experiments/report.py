@@ -244,6 +244,13 @@ def _pooled_table(pooled: pd.DataFrame, road_types: list[str], controllers: list
     return _md_table(["road type"] + [f"`{c}` vs `{BASELINE}`" for c in stacks], rows)
 
 
+def _never_started(runs: pd.DataFrame) -> pd.Series:
+    """True for runs whose scripted manoeuvre never started (`maneuver_started` false)."""
+    if "maneuver_started" not in runs:
+        return pd.Series(False, index=runs.index)
+    return runs["maneuver_started"].map(lambda v: str(v).strip().lower() == "false").astype(bool)
+
+
 def _cells(df: pd.DataFrame, road_type: str, sweep: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Runs of one road type (duplicates marked) and their paired summary per cell."""
     sub = distinct_runs(df[df["road_type"] == road_type])
@@ -268,10 +275,13 @@ def _road_type_table(df: pd.DataFrame, road_type: str, controllers: list[str], s
             gc = g[g["controller"] == c]
             dup = sorted(set(gc["duplicate_of"]) - {""})
             distinct = gc[gc["duplicate_of"] == ""]
-            text = _rms_cm(distinct[distinct["status"] == COMPLETED])
+            never = _never_started(distinct)
+            text = _rms_cm(distinct[(distinct["status"] == COMPLETED) & ~never])
             bad = distinct[distinct["status"] != COMPLETED]
             if len(bad):
                 text += f" ({len(bad)}/{len(distinct)} {', '.join(sorted(set(bad['status'])))})"
+            if never.any():
+                text += f" ({int(never.sum())} without the manoeuvre, not in the median)"
             if dup:
                 text += f" ({len(gc) - len(distinct)} = {', '.join(dup)})"
             cells.append(text)
