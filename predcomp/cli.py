@@ -156,8 +156,10 @@ def _cmd_maneuver(args: argparse.Namespace) -> int:
 def _summary_line(m: dict) -> str:
     x80 = m.get("lat_err_at_x80_m")
     x80_text = f"  e@X80 {x80:+.3f} m" if isinstance(x80, float) and x80 == x80 else ""
+    window = m.get("maneuver_rms_lat_err_m")
+    window_text = (f"  manoeuvre RMS {window:.3f} m" if isinstance(window, float) and window == window else "")
     return (f"{m['scenario']:24s} {m['controller']:13s} {m['status']:14s} "
-            f"RMS {m['rms_lat_err_m']:.3f} m  max {m['max_abs_lat_err_m']:.3f} m{x80_text}  "
+            f"run RMS {m['rms_lat_err_m']:.3f} m  max {m['max_abs_lat_err_m']:.3f} m{window_text}{x80_text}  "
             f"steer {m['max_abs_steer_rad']:.3f} rad  QP fails {m['qp_fail_count']}  "
             f"{_times(m['realtime_factor'])} real time")
 
