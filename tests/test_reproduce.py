@@ -115,8 +115,9 @@ def test_small_reproduce_writes_the_comparison(folders):
 def test_cli_collect_train_run_with_model(folders, tmp_path, capsys):
     _, train, tests = folders
     data = tmp_path / "data.csv"
+    # the built-in defaults (no settings file), the conditions the floor below was measured in
     assert main(["collect", str(train / "t_half_60.toml"), str(train / "t_straight.toml"),
-                 "--out", str(data)]) == 0
+                 "--out", str(data), "--settings", "none"]) == 0
     table = pd.read_csv(data)
     assert list(table.columns[:3]) == list(RUN_COLUMNS)
     assert set(table["run"]) == {"t_half_60", "t_straight"} and len(table) == 200 + 60
@@ -126,7 +127,7 @@ def test_cli_collect_train_run_with_model(folders, tmp_path, capsys):
     capsys.readouterr()
     out = tmp_path / "run"
     assert main(["run", str(tests["half_"]), "--controller", "mpc+elm", "--model", str(model),
-                 "--out", str(out)]) == 0
+                 "--out", str(out), "--settings", "none"]) == 0
     trace = pd.read_csv(out / "trace.csv")
     assert trace["pred_err_hat_m"].notna().all() and (trace["pred_err_hat_m"] != 0).all()
     assert (trace["steer_comp_rad"] != 0).any()
@@ -140,10 +141,11 @@ def test_cli_collect_train_run_with_model(folders, tmp_path, capsys):
     floored = scenario(tmp_path, "test_half_floor", 20.8333, 8.0, 0.5,
                        "[compensator]\nestimate_floor_scale = 1.0\n")
     assert main(["run", str(floored), "--controller", "mpc+elm", "--model", str(model),
-                 "--out", str(tmp_path / "run1")]) == 0
+                 "--out", str(tmp_path / "run1"), "--settings", "none"]) == 0
     assert (pd.read_csv(tmp_path / "run1" / "trace.csv")["steer_comp_rad"] == 0).all()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["controller"] == "mpc+elm" and "comp_gated_steps" in metrics
+    assert metrics["settings_file"] == "none" and metrics["settings_values"] == ""
 
 
 def test_run_without_or_with_a_wrong_model_exits_2(folders, tmp_path, capsys):
