@@ -217,7 +217,7 @@ def test_bad_input_still_gives_a_report(tmp_path, case):
         assert "No paired-difference figure" in text and "No RMS figure: no completed run has an RMS lateral error." in text
     if case == "one_seed":
         assert (root / "figures" / "paired_rms_diff_cm.png").is_file()
-        assert "fewer than 3 pairs" in text
+        assert "a hollow point has no interval (fewer than 3 distinct pairs" in text
     if case == "no_traffic":
         assert "No traffic runs in this batch" in text
     if case == "no_baseline":

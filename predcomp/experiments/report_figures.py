@@ -151,7 +151,12 @@ def _dot_panel(ax, rows: list[str], series: list[tuple[str, str, list[float], li
         xerr = np.vstack([np.where(np.isfinite(lo_a), med_a - lo_a, 0.0),
                           np.where(np.isfinite(hi_a), hi_a - med_a, 0.0)])
         xerr = np.where(np.isfinite(xerr), np.maximum(xerr, 0.0), 0.0)
-        ax.errorbar(med_a, y, xerr=xerr, fmt="o", ms=4, color=color, capsize=2, lw=1.0, label=label)
+        has_ci = np.isfinite(lo_a) & np.isfinite(hi_a)
+        ax.errorbar(med_a[has_ci], y[has_ci], xerr=xerr[:, has_ci], fmt="o", ms=4, color=color, capsize=2,
+                    lw=1.0, label=label)
+        # a point without an interval (one run, or too few pairs) is drawn hollow, apart from those with one
+        ax.plot(med_a[~has_ci], y[~has_ci], "o", ms=4, mfc="none", color=color,
+                label=None if has_ci.any() else label)
     ax.set_yticks(y0, rows, fontsize=7)
     ax.set_ylim(len(rows) - 0.5, -0.5)
     ax.set_xscale("linear")
@@ -253,7 +258,7 @@ def dot_plots(out_dir: Path, df: pd.DataFrame, road_types: list[str], contexts: 
             "(linear scale; negative = smaller error than the plain MPC), per road type (panel) and "
             "context (row): the median over the road type's paired runs (same scenario, context and "
             "seed, both completed, runs repeating another context's outcome counted once), whiskers the "
-            f"bootstrap 95 % CI; a point without whiskers rests on fewer than {stats.MIN_PAIRS} pairs. "
+            f"bootstrap 95 % CI; a hollow point has no interval (fewer than {stats.MIN_PAIRS} distinct pairs, or one run for every seed). "
             "The geometric baselines are in the next figure."))
     else:
         lines += [f"No paired-difference figure: no run of another MPC stack has a completed "

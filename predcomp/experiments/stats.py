@@ -201,8 +201,7 @@ def summarise_pairs(pairs: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
         # every seed gave the same run (free flow is deterministic): the one difference is
         # exact, there is no seed-to-seed spread to put an interval on
         deterministic = len(both) == 1 and len(g) > len(distinct)
-        if deterministic:
-            lo = hi = float(d[0])
+        exact = (float(d[0]),) * 2 if deterministic else (lo, hi)  # what the verdict takes as the CI
         base_med = float(both["baseline"].median()) if len(both) else math.nan
         pct_ok = math.isfinite(base_med) and base_med >= PERCENT_FLOOR_M
         p = both["pct"].to_numpy(dtype=float)
@@ -221,7 +220,7 @@ def summarise_pairs(pairs: pd.DataFrame, by: Sequence[str]) -> pd.DataFrame:
                      "steer_rate_ratio": float(np.nanmedian(both["steer_rate_ratio"].to_numpy(dtype=float)))
                      if "steer_rate_ratio" in both and np.isfinite(both["steer_rate_ratio"].to_numpy(
                          dtype=float)).any() else math.nan,
-                     "verdict": verdict(float(np.median(d)) if d.size else math.nan, lo, hi, base_med)})
+                     "verdict": verdict(float(np.median(d)) if d.size else math.nan, *exact, base_med)})
     return pd.DataFrame(rows)
 
 
