@@ -25,10 +25,13 @@ PARTS = ("sumo", "observe", "push", "reference", "controller", "plant", "bookkee
 # ------------------------------------------------------------------------------ loop
 
 def shipped(name: str):
-    """A shipped scenario by its name under ``scenarios/`` (e.g. ``traffic/motorway_dense``)."""
+    """A shipped scenario by its name under ``scenarios/`` (e.g. ``traffic/motorway_dense``), with
+    the built-in MPC settings (no settings file: Np 25, the figures' history is measured so)."""
+    import dataclasses
+
     from predcomp.scenario import load_scenario
 
-    return load_scenario(REPO / "scenarios" / f"{name}.toml")
+    return dataclasses.replace(load_scenario(REPO / "scenarios" / f"{name}.toml"), settings=None)
 
 
 def bare_sumo_loop_s(sc, seed: int) -> float:
