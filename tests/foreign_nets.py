@@ -172,12 +172,15 @@ def corridor_city(folder: Path) -> ForeignNet:
 def scenario_file(folder: Path, fnet: ForeignNet, duration_s: float, extra: str = "",
                   speed_mps: float | None = None, start_pos_m: float | None = None) -> Path:
     """A scenario TOML that drives ``fnet``'s route from its start position (default
-    ``fnet``'s); ``extra`` is appended (e.g. a ``[traffic]`` table)."""
+    ``fnet``'s); ``extra`` is appended (e.g. a ``[traffic]`` table). It runs the built-in MPC
+    settings (``settings = "none"``), which the corpus's bounds were measured with: the shipped
+    settings, tuned on motorway manoeuvres, steer the corridor city's turn to 0.33 m of max
+    lateral error against 0.10 m (the README's *Plugin mode*)."""
     route = ", ".join(f'"{e}"' for e in fnet.route)
     path = folder / f"{fnet.name}.toml"
     speed = fnet.speed_mps if speed_mps is None else speed_mps
     start = fnet.start_pos_m if start_pos_m is None else start_pos_m
-    path.write_text(f'road_type = "other"\nnet = "{fnet.net_file}"\nduration_s = {duration_s}\n'
+    path.write_text(f'road_type = "other"\nsettings = "none"\nnet = "{fnet.net_file}"\nduration_s = {duration_s}\n'
                     f'[ego]\nspeed_mps = {speed}\nroute = [{route}]\n'
                     f'start_lane = {fnet.start_lane}\nstart_pos_m = {start}\n{extra}')
     return path
@@ -202,6 +205,6 @@ def takeover_files(folder: Path, fnet: ForeignNet, duration_s: float, flow_vph: 
         f'<time><step-length value="0.05"/></time></configuration>\n')
     speed = fnet.speed_mps if speed_mps is None else speed_mps
     toml = folder / f"{fnet.name}_takeover.toml"
-    toml.write_text(f'road_type = "other"\nsumocfg = "{fnet.name}.sumocfg"\nduration_s = {duration_s}\n'
+    toml.write_text(f'road_type = "other"\nsettings = "none"\nsumocfg = "{fnet.name}.sumocfg"\nduration_s = {duration_s}\n'
                     f'[ego]\ntake_over = "ego0"\nspeed_mps = {speed}\n')
     return toml

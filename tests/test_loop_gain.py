@@ -45,8 +45,9 @@ def test_estimator_gain_is_kp_times_its_steering_slope():
 def test_true_error_gain_comes_from_what_the_model_leaves_out():
     """Measured median loop gain of the true error on the half DLC: 0.43 with the scenario's
     mismatch; 0.24 with none (the model has no tyre relaxation); 0.002 with none and the plant's
-    relaxation and compliance removed as well."""
-    sc = load_scenario(HALF)
+    relaxation and compliance removed as well. At the model-derived gain: no settings file (the
+    shipped one takes a quarter of it, kp_scale 0.25)."""
+    sc = dataclasses.replace(load_scenario(HALF), settings=None)
     zero = {"elm": linear_model("paper", {})}
     mismatched = loop_gain_along(sc, "mpc+elm", zero)["loop_gain_true"].median()
     exact = dataclasses.replace(sc, mismatch=ModelMismatch(0.0, 1.0))
