@@ -135,7 +135,7 @@ def grid_city(d: Path, vehicles: int, seed: int) -> tuple[Path, Path]:
                    f'value="{routes.name}"/></input><time><step-length value="0.05"/></time>'
                    '</configuration>')
     takeover = d / f"takeover_{vehicles}.toml"
-    takeover.write_text(f'road_type = "other"\nsumocfg = "{cfg.name}"\nduration_s = 60.0\n'
+    takeover.write_text(f'road_type = "other"\nsettings = "none"\nsumocfg = "{cfg.name}"\nduration_s = 60.0\n'
                         '[ego]\ntake_over = "ego"\nspeed_mps = 12.0\n')
     return cfg, takeover
 
