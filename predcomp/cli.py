@@ -167,8 +167,10 @@ def _cmd_maneuver(args: argparse.Namespace) -> int:
 def _summary_line(m: dict) -> str:
     x80 = m.get("lat_err_at_x80_m")
     x80_text = f"  e@X80 {x80:+.3f} m" if isinstance(x80, float) and x80 == x80 else ""
+    window = m.get("maneuver_rms_lat_err_m")
+    window_text = (f"  manoeuvre RMS {window:.3f} m" if isinstance(window, float) and window == window else "")
     return (f"{m['scenario']:24s} {m['controller']:13s} {m['status']:14s} "
-            f"RMS {m['rms_lat_err_m']:.3f} m  max {m['max_abs_lat_err_m']:.3f} m{x80_text}  "
+            f"run RMS {m['rms_lat_err_m']:.3f} m  max {m['max_abs_lat_err_m']:.3f} m{window_text}{x80_text}  "
             f"steer {m['max_abs_steer_rad']:.3f} rad  QP fails {m['qp_fail_count']}  "
             f"{_times(m['realtime_factor'])} real time")
 
@@ -191,7 +193,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from predcomp.sim.driver import make_controller_stack
     from predcomp.sim.records import COMPLETED
 
-    scenarios = load_scenarios(args.scenarios)
+    from predcomp.scenario import with_settings
+
+    scenarios = [with_settings(sc, args.settings) for sc in load_scenarios(args.scenarios)]
     controllers = args.controller or ["mpc"]
     check_controller_names(controllers)
     for name in controllers:  # a user's controller imports and builds before anything runs
@@ -304,7 +308,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: folder {out.parent} does not exist")
-    scenarios = load_scenarios(args.scenarios)
+    from predcomp.scenario import with_settings
+
+    scenarios = [with_settings(sc, args.settings) for sc in load_scenarios(args.scenarios)]
     table, metrics = collect(scenarios, args.controller, seed=args.seed)
     write_atomic(out, table.to_csv(index=False, float_format="%.9g"))
     for m in metrics:
@@ -340,11 +346,33 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     if args.runs < 1 or args.workers < 1:
         raise UsageError(f"--runs and --workers must be >= 1, got {args.runs} and {args.workers}")
     settings = ReproduceSettings(train=TrainSettings(seed=args.seed), figures=not args.no_figures,
-                                 robust_runs=args.runs, workers=args.workers, tune_mpc=not args.no_tuning)
+                                 robust_runs=args.runs, workers=args.workers, tune_mpc=not args.no_tuning,
+                                 settings_file=Path(args.settings) if args.settings else None)
     result = reproduce(Path(args.out), settings, progress=print)
     for name, t in {**result["targets"], **result.get("robust_targets", {})}.items():
         print(f"{'reached' if t['reached'] else 'MISSED '}  {name}")
     print(f"wrote {args.out}/paper_comparison.md and paper_comparison.json")
+    return 0
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from predcomp.errors import UsageError
+    from predcomp.experiments.tuning import write_tuned
+    from predcomp.scenario import load_scenarios
+
+    out = Path(args.out)
+    if out.suffix != ".toml":
+        raise UsageError(f"--out {out}: the settings file must end in .toml")
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: folder {out.parent} does not exist")
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    training = load_scenarios([args.training])
+    written = write_tuned(out, training, args.training, args.workers, progress=print)
+    for f in written:
+        print(f"wrote {f}")
     return 0
 
 
@@ -356,8 +384,11 @@ EVALUATE_SEEDS = "1-3"
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from predcomp.control.settings import DEFAULT_SETTINGS_FILE
     from predcomp.errors import UsageError
     from predcomp.shipped import shipped_root
+    from predcomp.experiments.evaluate import STACKS, check_stacks, train_models
+    from predcomp.scenario import load_scenarios, with_settings
 
     if args.scenarios is None:  # ./scenarios, else the installed package's own
         args.scenarios = "scenarios" if Path("scenarios").is_dir() else str(shipped_root() / "scenarios")
@@ -365,13 +396,30 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     road_scenarios = sorted(str(p) for p in root.glob("*.toml"))
     if not road_scenarios or not (root / "training").is_dir():
         raise UsageError(f"--scenarios {root}: expected road scenarios (*.toml) and a training/ folder")
+    if args.tune and args.settings:
+        raise UsageError("--tune and --settings: give one (--tune writes DIR/settings.toml and uses it)")
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    stacks = [c.strip() for text in args.controllers or [",".join(STACKS)] for c in text.split(",") if c.strip()]
+    check_stacks(stacks)
     out.mkdir(parents=True, exist_ok=True)
-    model = str(out / "elm.npz")
+    settings = args.settings  # None: each scenario's (without a settings key: the shipped file)
+    if args.tune:
+        print("== predcomp tune", flush=True)
+        code = main(["tune", "--out", str(out / "settings.toml"), "--training", str(root / "training"),
+                     "--workers", str(args.workers)])
+        if code:
+            return code
+        settings = str(out / "settings.toml")
+    shown = settings or f"each scenario's, by default {DEFAULT_SETTINGS_FILE}"
+    print(f"== train: the models of {', '.join(stacks)} (settings: {shown})", flush=True)
+    training = [with_settings(sc, settings) for sc in load_scenarios([root / "training"])]
+    models = train_models(stacks, training, out, progress=print)
     steps = [
-        ["collect", str(root / "training"), "--out", str(out / "train.csv")],
-        ["train", str(out / "train.csv"), "--out", model, "--features", "invariant"],
-        ["batch", *road_scenarios, "--out", str(out), "--model", model, "--workers", str(args.workers),
-         "--seeds", args.seeds],
+        ["batch", *road_scenarios, "--out", str(out), "--controllers", ",".join(stacks),
+         *[a for m in models for a in ("--model", str(m))], "--workers", str(args.workers),
+         "--seeds", args.seeds, *(["--settings", settings] if settings else []),
+         *(["--contexts", args.contexts] if args.contexts else [])],
         ["report", str(out)],
     ]
     for argv in steps:
@@ -437,7 +485,8 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     seeds = None
     if args.seeds:
         seeds = [s for text in args.seeds for s in parse_seeds(text)]
-    plan = plan_batch(args.scenarios, args.controllers, args.contexts, seeds, models=args.model or ())
+    plan = plan_batch(args.scenarios, args.controllers, args.contexts, seeds, models=args.model or (),
+                      settings=args.settings)
     out = Path(args.out)
     done = sum(is_finished(out, r.run_id) for r in plan.runs)
     print(f"{len(plan.runs)} runs of {len(plan.inputs)} scenario file(s), {done} already finished; "
@@ -499,6 +548,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Names the help texts list, written out so `predcomp --help` imports nothing heavy;
+#: `tests/test_readme_cli.py` checks them against the library's tables.
+CONTROLLER_NAMES = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", "mpc+elm", "mpc+bp", "mpc+linear",
+                    "mpc+elm-model", "mpc+linear-model", "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model")
+DEFAULT_CONTEXT_NAMES = ("free", "light", "dense", "lead_brake", "cut_in", "overtake", "evasive", "merge")
+FEATURE_SET_NAMES = ("paper", "invariant")
+EVALUATED_STACKS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-residual", "pure-pursuit", "stanley")
+SETTINGS_HELP = ("controller settings file (`predcomp tune` writes one; 'none': the built-in defaults; "
+                 "default: the scenario's settings key, else the shipped settings/tuned.toml)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="predcomp",
@@ -516,9 +576,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run scenarios in SUMO co-simulation, write trace.csv + metrics.json")
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario .toml files or folders")
     p.add_argument("--controller", action="append", metavar="NAME",
-                   help="controller stack (repeatable; default mpc): mpc, mpc-ideal, pure-pursuit, stanley, "
-                        "mpc+elm, mpc+bp, mpc+linear, mpc+elm-model, mpc+linear-model, mpc+oracle, mpc+oracle-model, "
-                        "or your own: module:factory or file.py:factory, optionally with (keyword=value, ...)")
+                   help="controller stack (repeatable; default mpc): " + ", ".join(CONTROLLER_NAMES)
+                        + ", or your own: module:factory or file.py:factory, optionally with (keyword=value, ...)")
     p.add_argument("--model", action="append", metavar="FILE",
                    help="estimator model file from `predcomp train` (repeatable, one per kind; "
                         "default: the scenario's [estimator] model_file)")
@@ -545,6 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="write into an --out folder that holds other files (default: refuse, unless it is "
                         "empty or an earlier `predcomp run` result)")
+    p.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
     p.set_defaults(handler=_cmd_run)
 
     p = sub.add_parser("batch", help="run scenario x context x controller x seed (and sweeps), "
@@ -556,17 +616,17 @@ def build_parser() -> argparse.ArgumentParser:
                               "lost_path, ...); error or worker_died for a run that raised or whose worker "
                               "process died (retried by a rerun); pending for a run not run yet (the batch "
                               "was interrupted or is still running: rerun the same command to resume). "
-                              "Progress: a bar on a terminal, otherwise a line every 10 runs (or 10 %%) on "
+                              "Progress: a bar on a terminal, otherwise a line every 10 runs (or 10 %) on "
                               "stderr. Dask's logs are shown from WARNING up, from INFO with -v.")
     p.add_argument("scenarios", nargs="+", metavar="SCENARIO_OR_DIR", help="scenario .toml files or folders")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (rerun to resume)")
     p.add_argument("--controllers", action="append", metavar="A,B",
                    help="controller stacks (comma-separated, repeatable; default: mpc, mpc+elm or "
-                        "mpc-ideal, pure-pursuit, stanley); your own as module:factory(keyword=value, ...)")
+                        "mpc-ideal, pure-pursuit, stanley): " + ", ".join(CONTROLLER_NAMES)
+                        + "; your own as module:factory(keyword=value, ...)")
     p.add_argument("--contexts", action="append", metavar="A,B",
                    help="traffic contexts (comma-separated, repeatable, compose with '+'; default: "
-                        "free, light, dense, lead_brake, cut_in, overtake, merge; 'scenario' = the "
-                        "file's own traffic)")
+                        + ", ".join(DEFAULT_CONTEXT_NAMES) + "; 'scenario' = the file's own traffic)")
     p.add_argument("--seeds", action="append", metavar="1,2,5-7",
                    help="seeds of every run (default: each scenario's seed)")
     p.add_argument("--model", action="append", metavar="FILE",
@@ -581,6 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (terminal) or progress lines (stderr not a terminal)")
     p.add_argument("--strict", action="store_true", help="exit 1 when a run failed (raised, worker died)")
+    p.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
     p.set_defaults(handler=_cmd_batch)
 
     p = sub.add_parser("bench", help="measure controller, plant, loop, estimator and batch speed in one run; "
@@ -593,8 +654,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR", help="a batch results folder (with metrics.csv)")
     p.set_defaults(handler=_cmd_report)
 
-    p = sub.add_parser("evaluate", help="the default evaluation: collect + train the estimator, batch every "
-                       "road scenario x controller x traffic context, report")
+    p = sub.add_parser("evaluate", help="the default evaluation: train every model the stacks need, batch "
+                       "every road scenario x controller x traffic context with the shipped settings, report")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (resumable)")
     p.add_argument("--scenarios", default=None, metavar="DIR",
                    help="folder with the road scenarios (*.toml) and training/ (default: ./scenarios, else "
@@ -602,7 +663,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="parallel SUMO processes (default 2)")
     p.add_argument("--seeds", default=EVALUATE_SEEDS, metavar="1,2,5-7",
                    help=f"seeds of every run (default {EVALUATE_SEEDS}: enough pairs per cell for a "
-                        "confidence interval and a paired test)")
+                        "confidence interval, and per road type for a paired test)")
+    p.add_argument("--controllers", action="append", metavar="A,B",
+                   help="controller stacks (comma-separated, repeatable; default: "
+                        + ", ".join(EVALUATED_STACKS) + "); the models they need are trained first")
+    p.add_argument("--contexts", metavar="A,B",
+                   help="traffic contexts (default: batch's default contexts)")
+    settings_group = p.add_mutually_exclusive_group()
+    settings_group.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
+    settings_group.add_argument("--tune", action="store_true",
+                                help="tune first on the training scenarios (`predcomp tune`, writes "
+                                     "DIR/settings.toml) and run with those settings")
     p.set_defaults(handler=_cmd_evaluate)
 
     p = sub.add_parser("init", help="copy the shipped scenarios/ and sumo_nets/ into DIR (a working copy)")
@@ -657,13 +728,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DATA.csv", help="output table, one row per control step")
     p.add_argument("--controller", default="mpc", help="controller stack (default mpc)")
     p.add_argument("--seed", type=int, default=None, help="SUMO seed (default: each scenario's)")
+    p.add_argument("--settings", metavar="FILE", help=SETTINGS_HELP)
     p.set_defaults(handler=_cmd_collect)
 
     p = sub.add_parser("train", help="fit ELM (and BP, linear baselines) on collected data; compare them")
     p.add_argument("data", metavar="DATA.csv", help="table written by `predcomp collect`")
     p.add_argument("--out", required=True, metavar="MODEL.npz",
                    help="ELM model file (BP and linear go beside it: <stem>-bp.npz, <stem>-linear.npz)")
-    p.add_argument("--features", choices=("paper", "invariant"), default="paper", help="feature set (default paper)")
+    p.add_argument("--features", choices=FEATURE_SET_NAMES, default="paper",
+                   help="feature set (default paper): " + ", ".join(FEATURE_SET_NAMES))
     p.add_argument("--hidden", type=_hidden, default="auto", metavar="N",
                    help="hidden nodes, or 'auto' to choose on validation (default auto; the paper: 55)")
     p.add_argument("--C", type=_positive, nargs="+", metavar="C",
@@ -679,7 +752,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="parallel processes for the perturbed runs (default 2)")
     p.add_argument("--no-tuning", action="store_true",
                    help="keep the scenarios' MPC weights and the default compensator gains (no baseline tuning)")
+    p.add_argument("--settings", metavar="FILE",
+                   help="take the MPC and compensation settings from this file instead of tuning")
     p.set_defaults(handler=_cmd_reproduce)
+
+    p = sub.add_parser("tune", help="choose the MPC's weights and the compensation on the training scenarios; "
+                                    "write a settings file")
+    p.add_argument("--out", required=True, metavar="FILE.toml",
+                   help="settings file (the tuning tables go beside it: <stem>-mpc_tuning.csv, "
+                        "<stem>-compensation_tuning.csv)")
+    p.add_argument("--training", default="scenarios/training", metavar="DIR",
+                   help="training scenarios (default scenarios/training)")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.set_defaults(handler=_cmd_tune)
 
     return parser
 

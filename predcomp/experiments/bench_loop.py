@@ -27,10 +27,13 @@ PARTS = ("sumo", "observe", "push", "reference", "controller", "plant", "bookkee
 # ------------------------------------------------------------------------------ loop
 
 def shipped(name: str):
-    """A shipped scenario by its name under ``scenarios/`` (e.g. ``traffic/motorway_dense``)."""
+    """A shipped scenario by its name under ``scenarios/`` (e.g. ``traffic/motorway_dense``), with
+    the built-in MPC settings (no settings file: Np 25, the figures' history is measured so)."""
+    import dataclasses
+
     from predcomp.scenario import load_scenario
 
-    return load_scenario(REPO / "scenarios" / f"{name}.toml")
+    return dataclasses.replace(load_scenario(REPO / "scenarios" / f"{name}.toml"), settings=None)
 
 
 def bare_sumo_loop_s(sc, seed: int) -> float:
@@ -134,7 +137,7 @@ def grid_city(d: Path, vehicles: int, seed: int) -> tuple[Path, Path]:
                    f'value="{routes.name}"/></input><time><step-length value="0.05"/></time>'
                    '</configuration>')
     takeover = d / f"takeover_{vehicles}.toml"
-    takeover.write_text(f'road_type = "other"\nsumocfg = "{cfg.name}"\nduration_s = 60.0\n'
+    takeover.write_text(f'road_type = "other"\nsettings = "none"\nsumocfg = "{cfg.name}"\nduration_s = 60.0\n'
                         '[ego]\ntake_over = "ego"\nspeed_mps = 12.0\n')
     return cfg, takeover
 

@@ -24,7 +24,9 @@ import numpy as np
 from predcomp.control.controller_spec import build_stack, is_import_spec
 from predcomp.control.controllers import COMPENSATED, Controller, StepContext, make_controller
 from predcomp.control.external import ControllerSetup, ExternalStack, as_estimators
+from predcomp.control.mpc import MpcConfig
 from predcomp.control.prediction_model import lateral_prediction_error_m, prediction_error
+from predcomp.control.settings import resolve as resolve_settings
 from predcomp.learning.features import step_inputs
 from predcomp.road.course import Course, build_course, lanes_left_of
 from predcomp.road.drivable import DrivableSpan, drivable_span, footprint_overhang_m
@@ -194,6 +196,17 @@ class EgoDriver:
         waited_from = self.time_s if self._waiting_since_s is None else self._waiting_since_s
         self.maneuver_wait_s, self.maneuver_started = self.time_s - waited_from, True
         logger.info("t=%.2f s: %s starts at s = %.0f m", self.time_s, type(m).__name__, start)
+
+    def maneuver_outcome(self) -> tuple[bool | None, float]:
+        """Whether the scripted manoeuvre started (None: the scenario has none) and how long
+        after its schedule, s (NaN when it never started: postponed to the end, or the run
+        ended before the ego reached it)."""
+        if self.maneuver_started is None:
+            return None, math.nan
+        m = self.course.scripted
+        started = bool(self.maneuver_started and self._pending is None and m is not None
+                       and self.course.base_s(self.s_m) >= m.start_s_m)
+        return started, (self.maneuver_wait_s if started else math.nan)
 
     def evading(self, base_s_m: float) -> bool:
         """True while a TTC-triggered (evasive) swerve is armed and fits the road here, or
@@ -461,31 +474,38 @@ def course_for(scenario: Scenario, vehicle: VehicleParams, route: tuple[str, ...
     return course, start_base_s
 
 
-def make_controller_stack(scenario: Scenario, controller: Any, estimators: dict | None = None) -> Controller:
-    """The controller stack a run of ``scenario`` drives with.
+def make_controller_stack(scenario: Scenario, controller: Any,
+                          estimators: dict | None = None) -> tuple[Controller, MpcConfig, dict]:
+    """The controller stack a run of ``scenario`` drives with, the MPC configuration it runs
+    and the settings record (`predcomp.control.settings.resolve`).
 
     ``controller`` is a built-in stack name (`predcomp.control.controllers.CONTROLLERS`), a
     ``module:factory(...)`` text (`predcomp.control.controller_spec`), a factory called with
     the scenario's `ControllerSetup`, or an object with ``step(state, ref, time_s)``
     (`predcomp.control.external.SteeringController`). ``estimators`` may hold predcomp
-    models or objects of the `predcomp.control.external.Estimator` protocol.
+    models or objects of the `predcomp.control.external.Estimator` protocol. The settings
+    file applies to the built-in stacks; a user's controller gets the scenario's own values.
     """
     vehicle = scenario.ego.vehicle_params
     if not isinstance(controller, str) or is_import_spec(controller):
         from predcomp.vehicle.bicycle import apply_mismatch
 
+        _, _, record = resolve_settings(None, "", scenario.mpc, scenario.compensator)
         plant_model = bicycle_params(vehicle)
         setup = ControllerSetup(plant_model=plant_model, mpc_model=apply_mismatch(plant_model, scenario.mismatch),
                                 mpc=scenario.mpc, scenario_name=scenario.name)
-        return build_stack(controller, setup)
+        return build_stack(controller, setup), scenario.mpc, record
     if estimators is None and controller in COMPENSATED and scenario.estimator.model_file:
         from predcomp.learning.estimators import load_model
 
         model = load_model(scenario.estimator.model_file, scenario.estimator.features)
         estimators = {model.kind: model}
-    return make_controller(controller, bicycle_params(vehicle), scenario.mismatch, scenario.mpc,
-                           estimators=as_estimators(estimators), compensator=scenario.compensator,
-                           vehicle=vehicle, mu=scenario.mu)
+    mpc_config, compensator, record = resolve_settings(
+        scenario.settings, controller, scenario.mpc, scenario.compensator, scenario.explicit)
+    stack = make_controller(controller, bicycle_params(vehicle), scenario.mismatch, mpc_config,
+                            estimators=as_estimators(estimators), compensator=compensator,
+                            vehicle=vehicle, mu=scenario.mu)
+    return stack, mpc_config, record
 
 
 def make_driver(scenario: Scenario, controller_name: Any, *, route: tuple[str, ...] | None = None,
@@ -504,13 +524,14 @@ def make_driver(scenario: Scenario, controller_name: Any, *, route: tuple[str, .
         d = vehicle.cg_to_front_m + vehicle.front_overhang_m
         cg_xy = (start_pose[0] - d * math.cos(start_pose[2]), start_pose[1] - d * math.sin(start_pose[2]))
     course, start_base_s = course_for(scenario, vehicle, route, start_lane, cg_xy)
-    controller = make_controller_stack(scenario, controller_name, estimators)
+    controller, mpc_config, settings_record = make_controller_stack(scenario, controller_name, estimators)
     driver = EgoDriver(course, vehicle, controller, scenario.mu, scenario.control_period_s,
-                       scenario.ego.speed_mps, start_base_s, scenario.mpc.horizon_steps,
+                       scenario.ego.speed_mps, start_base_s, mpc_config.horizon_steps,
                        overtake=OvertakePolicy() if scenario.ego.overtake else None,
                        home_lane=scenario.ego.start_lane if start_lane is None else start_lane,
                        gap_acceptance=scenario.reference.gap_acceptance,
                        trigger_ttc_s=scenario.reference.trigger_ttc_s)
+    driver.settings_record = settings_record
     if start_pose is not None and cg_xy is not None:
         driver.state = driver.plant.initial_state(cg_xy[0], cg_xy[1], start_pose[2], start_pose[3])
     net = read_net(scenario.net_file)
