@@ -551,7 +551,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 #: Names the help texts list, written out so `predcomp --help` imports nothing heavy;
 #: `tests/test_readme_cli.py` checks them against the library's tables.
 CONTROLLER_NAMES = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", "mpc+elm", "mpc+bp", "mpc+linear",
-                    "mpc+elm-model", "mpc+linear-model", "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model")
+                    "mpc+elm-model", "mpc+linear-model", "mpc+elm-residual", "mpc+oracle", "mpc+oracle-model",
+                    "mpc-true", "mpc+elm-dynamics", "mpc+prbs", "mpc+elm-dynamics+prbs")
 DEFAULT_CONTEXT_NAMES = ("free", "light", "dense", "lead_brake", "cut_in", "overtake", "evasive", "merge")
 FEATURE_SET_NAMES = ("paper", "invariant")
 EVALUATED_STACKS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-residual", "pure-pursuit", "stanley")

@@ -70,8 +70,7 @@ def test_same_seed_gives_identical_trace(tmp_path):
 
 
 def test_mismatched_mpc_tracks_worse_than_ideal(tmp_path):
-    # at the same weights (no settings file: the shipped one tunes mpc-ideal on its own,
-    # to r_steer_rate 100 against mpc's 800, and then it tracks this DLC worse than mpc)
+    # at the same weights: the built-in ones (no settings file)
     sc = replace(load_scenario(scenario_file(tmp_path, "paper_dlc_half_75kmh")), settings=None)
     ideal = run_scenario(sc, "mpc-ideal").metrics
     mismatched = run_scenario(sc, "mpc").metrics

@@ -190,9 +190,12 @@ def test_readme_robust_table_has_every_condition_and_the_generated_header():
 
 
 #: How far a rerun's median may sit from the README's (rounded) cell: half the cell's last
-#: digit, plus what moved between numpy's X86_V2 and X86_V3 kernels (RUN_TOLERANCE_NOTE).
-RMS_TOL_M = 0.0005 + 0.0
-REDUCTION_TOL_PP = 0.5 + 0.0
+#: digit, plus what moved between numpy's X86_V2 and X86_V3 kernels. Measured on the eight
+#: headline cells (`python tests/readme_table.py` at both levels): at most 5e-12 pp and
+#: 4e-17 m, so the median over 10 perturbed runs is CPU-independent to far below a digit;
+#: the margin is rounded up to 1e-6 pp / 1e-9 m.
+RMS_TOL_M = 0.0005 + 1e-9
+REDUCTION_TOL_PP = 0.5 + 1e-6
 
 
 def test_readme_headline_cells_hold_on_a_rerun():

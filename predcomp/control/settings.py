@@ -2,8 +2,8 @@
 
 A settings file (TOML) holds what tuning chooses (`predcomp tune`,
 `predcomp.experiments.tuning`): per controller *family* the MPC's weights and horizons
-(``[families.mpc]`` for the mismatched MPC and every stack built on it,
-``[families."mpc-ideal"]`` for the MPC with the plant's own parameters), and per
+(``[families.mpc]`` for the mismatched MPC, every stack built on it and the ceilings,
+which share its weights; another family only where a file names one), and per
 compensated *stack* its gains and slip-gate onsets (``[stacks."mpc+elm"]``). This
 module owns reading, writing and applying it: `load_settings` validates a file into a
 frozen `ControllerSettings`, `dumps` writes one, and `resolve` gives the MPC
@@ -12,9 +12,8 @@ explicitly wins over the settings file. The repository ships the tuned file
 (`DEFAULT_SETTINGS_FILE`); a scenario without a ``settings`` key uses it.
 
 Which family a stack belongs to comes from its name alone (`family_of`), so a stack
-added later needs no code here: ``mpc-ideal`` (or any stack the file names in
-``[families]``) has its own, every other ``mpc*`` stack the mismatched MPC's, the
-geometric baselines none.
+added later needs no code here: a stack the file names in ``[families]`` has its own,
+every other ``mpc*`` stack the mismatched MPC's, the geometric baselines none.
 """
 
 from __future__ import annotations

@@ -130,8 +130,11 @@ def settings_from(mpc_chosen: dict[str, dict], compensation: dict, limit_rad: fl
         values.setdefault("limit_rad", float(limit_rad))
     stacks = {name: {k: values[k] for k in MODE_KEYS[mode] if k in values}
               for name, (_, mode) in COMPENSATED.items()}
+    # only the mismatched MPC's family: the ceilings (`mpc-ideal`, `mpc-true`) share its weights and
+    # horizon, so that only the model differs (a ceiling tuned on its own bounds nothing; its own
+    # choice stays in the tuning table)
     families = {f: {k: (int(v) if k == "horizon_steps" else float(v)) for k, v in c.items()}
-                for f, c in mpc_chosen.items() if c}
+                for f, c in mpc_chosen.items() if c and f == "mpc"}
     return ControllerSettings.build(families, {n: v for n, v in stacks.items() if v})
 
 
@@ -238,9 +241,11 @@ def settings_text(mpc_table: pd.DataFrame, compensation_table: pd.DataFrame, tra
 
     settings = settings_from(choose_mpc(mpc_table), choose_compensation(compensation_table), DEFAULT_LIMIT_RAD)
     header = ["Controller settings chosen on the training scenarios only (`predcomp tune`).",
-              "families: the MPC's weights and horizon per controller family (`mpc`: the mismatched",
-              "MPC and every stack built on it); stacks: each compensated stack's gains and slip-gate",
-              "onsets, selected with the true error on the training double lane changes.",
+              "families: the MPC's weights and horizon (`mpc`: the mismatched MPC, every stack built on",
+              "it, and the ceilings mpc-ideal and mpc-true, which share them so that only the model",
+              "differs; mpc-ideal's own tuning is in the table beside this file). stacks: each",
+              "compensated stack's gains and slip-gate onsets, selected with the true error on the",
+              "training double lane changes.",
               "Regenerate with the command below; the tables it chose from are beside this file."]
     return dumps(settings, header, {"written_by": command, "training": training})
 
