@@ -27,6 +27,10 @@ KEYS = ("controller_step_p50_ms", "controller_step_p99_ms", "controller_step_p99
         "elm_predict_us", "batch_speedup_2_workers", "dynamics_step_p50_ms", "dynamics_step_p99_ms",
         "dynamics_step_p999_ms")
 
+#: Differences of two timings (and their ratio): finite, but of no guaranteed sign in a quick run
+#: on a loaded machine (seen: extra_step_ms_1000_veh -7.5 at a load average of 10).
+DIFFERENCES = ("extra_step_ms_dense", "extra_step_ms_100_veh", "extra_step_ms_1000_veh", "extra_step_growth")
+
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
@@ -46,6 +50,9 @@ def test_every_key_is_there_finite_and_positive(bench):
         value = result[key]
         if key == "cvxpy_rebuild_ratio" and value is None:  # cvxpy not installed: a reason instead
             assert "cvxpy" in result["cvxpy_rebuild_ratio_reason"]
+            continue
+        if key in DIFFERENCES:  # our loop's time minus bare SUMO's: under load a quick run can go below 0
+            assert isinstance(value, float) and math.isfinite(value), (key, value)
             continue
         if key == "degraded_step_share":  # a share, and 0 when no step hit the limit
             assert isinstance(value, float) and 0.0 <= value <= 1.0, value
