@@ -18,6 +18,21 @@ import numpy as np
 
 
 @numba.njit(cache=True)
+def _slack_and_hessian(Hq, slack_w, P_rows, P_cols, nc, q_out, Px_out):
+    """The slack variables' linear cost, and P's stored entries (upper triangle) from the input
+    block Hq and the slack weights."""
+    for k in range(slack_w.shape[0]):
+        q_out[nc + k] = slack_w[k]
+    for t in range(P_rows.shape[0]):
+        rr = P_rows[t]
+        cc = P_cols[t]
+        if rr >= nc:
+            Px_out[t] = slack_w[rr - nc] if rr == cc else 0.0
+        else:
+            Px_out[t] = Hq[rr, cc]
+
+
+@numba.njit(cache=True)
 def _condense(At, Bt, xi0, Hh, y_ref, qbar, r_weight, nc, P_rows, P_cols, slack_w, Cc, q_out, Px_out,
               Gc_out, fc_out):
     """Condensed QP data of the Δu-augmented model (paper eq. (4)-(5)), in place.
@@ -92,15 +107,7 @@ def _condense(At, Bt, xi0, Hh, y_ref, qbar, r_weight, nc, P_rows, P_cols, slack_
                     acc += G[i - j1, o] * qbar[o] * G[i - j2, o]
             Hq[j1, j2] = acc
         Hq[j1, j1] += r_weight
-    for k in range(slack_w.shape[0]):
-        q_out[nc + k] = slack_w[k]
-    for t in range(P_rows.shape[0]):
-        rr = P_rows[t]
-        cc = P_cols[t]
-        if rr >= nc:
-            Px_out[t] = slack_w[rr - nc] if rr == cc else 0.0
-        else:
-            Px_out[t] = Hq[rr, cc]
+    _slack_and_hessian(Hq, slack_w, P_rows, P_cols, nc, q_out, Px_out)
 
 
 @numba.njit(cache=True)
@@ -234,15 +241,7 @@ def _condense_ltv(At, Bt, xi0, Hh, y_ref, qbar, r_weight, nc, P_rows, P_cols, sl
                     acc += Th_out[i, j1, o] * qbar[o] * Th_out[i, j2, o]
             Hq[j1, j2] = acc
         Hq[j1, j1] += r_weight
-    for k in range(slack_w.shape[0]):
-        q_out[nc + k] = slack_w[k]
-    for t in range(P_rows.shape[0]):
-        rr = P_rows[t]
-        cc = P_cols[t]
-        if rr >= nc:
-            Px_out[t] = slack_w[rr - nc] if rr == cc else 0.0
-        else:
-            Px_out[t] = Hq[rr, cc]
+    _slack_and_hessian(Hq, slack_w, P_rows, P_cols, nc, q_out, Px_out)
 
 
 @numba.njit(cache=True)
