@@ -134,6 +134,7 @@ class RecordingWatcher(Watcher):
 
 @pytest.mark.sumo
 def test_a_watched_run_follows_the_ego_draws_moving_paths_and_saves_screenshots(virtual_display, tmp_path):
+    from predcomp.control.settings import resolve
     from predcomp.sim.cosim import run_scenario
 
     scenario = load_scenario(short_curve(tmp_path, 3.0))
@@ -142,6 +143,9 @@ def test_a_watched_run_follows_the_ego_draws_moving_paths_and_saves_screenshots(
     watcher = RecordingWatcher(WatchSettings(speed=speed, screenshot_dir=shots, screenshot_period_s=1.0))
     # the oracle feedforward: a compensated stack without a model file
     result = run_scenario(scenario, "mpc+oracle", watch=watcher)
+    horizon = resolve(scenario.settings, "mpc+oracle", scenario.mpc, scenario.compensator,
+                      scenario.explicit)[0].horizon_steps
+    horizon_m = horizon * scenario.control_period_s * 30.0
     try:
         assert result.outcome.status == "completed", result.outcome.reason
         steps = len(result.trace)
@@ -157,9 +161,9 @@ def test_a_watched_run_follows_the_ego_draws_moving_paths_and_saves_screenshots(
                 np.testing.assert_allclose(held[name], drawn[name], atol=1e-3)
             moved_m = np.linalg.norm(watcher.shapes[-1][name][0] - watcher.shapes[0][name][0])
             assert 75.0 < moved_m < 95.0  # 3 s at 30 m/s, less one step
-            # the horizon: 25 steps of 50 ms at about 30 m/s
+            # the horizon in force (the settings file's): its steps of 50 ms at about 30 m/s
             length_m = np.linalg.norm(np.diff(watcher.shapes[-1][name], axis=0), axis=1).sum()
-            assert 30.0 < length_m < 45.0
+            assert 0.8 * horizon_m < length_m < 1.2 * horizon_m
         # a screenshot per simulated second from 1 s on, written by sumo-gui as PNG
         assert len(watcher.screenshots) == 2
         for path in watcher.screenshots:

@@ -209,11 +209,14 @@ class ExternalEstimator:
 
 
 def as_estimators(estimators: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    """``estimators`` with every object that is not a predcomp model wrapped in `ExternalEstimator`."""
+    """``estimators`` with every object that is not a predcomp model wrapped in `ExternalEstimator`
+    (predcomp's error estimators have ``predict_one``; its dynamics residual is passed as it is)."""
+    from predcomp.learning.dynamics import DynamicsResidual
+
     if estimators is None:
         return None
-    return {kind: est if callable(getattr(est, "predict_one", None)) else ExternalEstimator(est, kind)
-            for kind, est in estimators.items()}
+    return {kind: est if callable(getattr(est, "predict_one", None)) or isinstance(est, DynamicsResidual)
+            else ExternalEstimator(est, kind) for kind, est in estimators.items()}
 
 
 __all__ = [
