@@ -26,11 +26,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pandas as pd  # noqa: E402
 
+from predcomp.control.settings import DEFAULT_SETTINGS_FILE, load_settings  # noqa: E402
 from predcomp.experiments import dynamics, robust  # noqa: E402
 from predcomp.experiments.tuning import with_mpc  # noqa: E402
 from predcomp.scenario import load_scenario, load_scenarios  # noqa: E402
 
-TUNED = {"r_steer_rate": 800.0, "horizon_steps": 35}
+#: The tuned MPC weights and horizon (the shipped settings' `mpc` family: r 800, N 35), which
+#: every controller here runs at
+TUNED = load_settings(DEFAULT_SETTINGS_FILE).family("mpc")
 REPO = Path(__file__).resolve().parents[1]
 CONTROLLERS = ("mpc", "mpc-ideal", "mpc-true", "mpc+elm-dynamics")
 

@@ -771,8 +771,8 @@ class PathTrackingMpc:
         Returns
         -------
         numpy.ndarray or None
-            (Np + 1, 8) full states (`prediction_model.rollout`) for the inputs u_m(t-1) plus
-            the cumulated planned increments, held after Nc, within the steering bound;
+            (Np + 1, 8) full states of this MPC's own prediction (`_rollout_plan`) for u_m(t-1)
+            plus the cumulated planned increments, held after Nc, within the steering bound;
             None when the last step built no QP (rejected inputs) or after `reset`.
         """
         if self._plan is None:
