@@ -97,7 +97,7 @@ def test_cli_settings_errors_exit_2(tmp_path, capsys):
 def test_shipped_settings_are_what_the_tuning_record_gives():
     """The committed file equals what `predcomp tune --out settings/tuned.toml` writes from the
     tables it recorded beside it (the fast path: the choice and the serialisation of the
-    tuning's recorded result; the tuning itself runs 600 SUMO runs, too slow for a test).
+    tuning's recorded result; the tuning itself runs 1200 SUMO runs, too slow for a test).
     Regenerate both with that command."""
     stem = DEFAULT_SETTINGS_FILE.with_suffix("")
     tables = [pd.read_csv(io.StringIO(Path(f"{stem}-{name}.csv").read_text()))
@@ -110,7 +110,8 @@ def test_shipped_settings_are_what_the_tuning_record_gives():
     chosen = choose_mpc(tables[0])
     mpc = tables[0][(tables[0]["family"] == "mpc") & (tables[0]["unstable_runs"] == 0)]
     best = mpc.loc[mpc["gmean_rms_lat_err_m"].idxmin()]
-    assert chosen["mpc"] == {"r_steer_rate": float(best["r_steer_rate"]), "horizon_steps": int(best["horizon_steps"])}
+    assert chosen["mpc"] == {"r_steer_rate": float(best["r_steer_rate"]), "horizon_steps": int(best["horizon_steps"]),
+                             "control_horizon_steps": int(best["control_horizon_steps"])}
     assert set(choose_compensation(tables[1])) == {"kp_scale", "injection_gain", "gate_onset", "injection_gate_onset"}
 
 

@@ -10,10 +10,15 @@ on training scenarios only:
   (`predcomp.control.learned_dynamics.residual_targets`);
 - DAgger (`DAGGER_ITERATIONS`): the dithered stack itself on the same scenarios, its rows
   added (``<run>@dagger<i>``, grouped with ``<run>`` in the folds), refit;
-- the gain (`select_gain`): `GAINS`, zero among them, each run on every training scenario
-  without dither, paired with ``mpc``; the smallest geometric mean of the RMS ratio among
-  the gains with no training run worse than ``mpc`` (by more than `HARM_TOL`; zero when
-  none qualifies).
+- the gain and the slip gate's onset (`select_gain`): every pair of `GAINS` (zero among
+  them) and `GATE_ONSETS` (None: no gate), each run on every training scenario without
+  dither, paired with ``mpc``; the smallest geometric mean of the RMS ratio among the pairs
+  with no training run worse than ``mpc`` (by more than `HARM_TOL`; gain zero when none
+  qualifies). The gate is there because the tuned weights favour the nominal model's
+  errors on the mild manoeuvres: the true-model ceiling ``mpc-true`` at those weights
+  tracks `train_dlc_half_55kmh` 9 % worse than ``mpc``, while with every predicted input
+  free (no move blocking) it tracks better than ``mpc-ideal`` and ``mpc`` on every DLC
+  tried; the tuning keeps the move blocking (`predcomp.experiments.tuning.GRID`).
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ logger = logging.getLogger(__name__)
 STACK = "mpc+elm-dynamics"
 DAGGER_ITERATIONS = 1
 GAINS = (0.0, 0.25, 0.5, 0.75, 1.0)
+#: Slip utilisations from which the residual acts (`DynamicsResidual.gate_onset`; None: everywhere).
+GATE_ONSETS = (None, 0.25, 0.5, 0.75, 1.0)
 #: A training run counts as worse than ``mpc`` past this share of its RMS error (and 0.1 mm).
 HARM_TOL = 0.02
 HARM_FLOOR_M = 1e-4
@@ -79,9 +86,9 @@ def train(training: list[Scenario], seed: int = 0, iterations: int = DAGGER_ITER
 
 
 def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[float, ...] = GAINS,
-                progress: Callable[[str], None] | None = None,
-                harm_reference: str = "mpc") -> tuple[DynamicsResidual, pd.DataFrame]:
-    """The model with the selected gain, and the table of every gain's training RMS ratios.
+                progress: Callable[[str], None] | None = None, harm_reference: str = "mpc",
+                onsets: tuple[float | None, ...] = GATE_ONSETS) -> tuple[DynamicsResidual, pd.DataFrame]:
+    """The model with the selected gain and gate onset, and the table of every pair's training RMS ratios.
 
     ``harm_reference="mpc"``: a run is worse when it is worse than ``mpc`` (the rule as
     stated). ``"ceiling"``: worse than both ``mpc`` and the true-model ceiling ``mpc-true`` at
@@ -98,21 +105,27 @@ def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[
     base = {sc.name: run_metrics(sc, "mpc", {})["rms_lat_err_m"] for sc in training}
     bound = dict(base) if harm_reference == "mpc" else {
         sc.name: max(base[sc.name], run_metrics(sc, "mpc-true", {})["rms_lat_err_m"]) for sc in training}
+    pairs = [(float(g), o) for g in gains for o in (onsets if g != 0.0 else (None,))]  # gain 0: one run
     rows = []
-    for g in gains:
-        est = {DYNAMICS_KIND: dataclasses.replace(model, gain=float(g))}
+    for g, onset in pairs:
+        est = {DYNAMICS_KIND: dataclasses.replace(model, gain=g, gate_onset=onset)}
         for sc in training:
             rms = run_metrics(sc, STACK, est)["rms_lat_err_m"]
-            rows.append({"gain": g, "run": sc.name, "rms_lat_err_m": rms, "mpc_rms_lat_err_m": base[sc.name],
-                         "bound_rms_lat_err_m": bound[sc.name],
+            rows.append({"gain": g, "gate_onset": onset, "run": sc.name, "rms_lat_err_m": rms,
+                         "mpc_rms_lat_err_m": base[sc.name], "bound_rms_lat_err_m": bound[sc.name],
                          "ratio": rms / base[sc.name] if base[sc.name] > 0 else math.nan})
     table = pd.DataFrame(rows)
     table["worse"] = (table["rms_lat_err_m"] - table["bound_rms_lat_err_m"]
                       > np.maximum(HARM_TOL * table["bound_rms_lat_err_m"], HARM_FLOOR_M))
-    summary = table.groupby("gain").agg(geo_mean=("ratio", lambda r: float(np.exp(np.mean(np.log(r.dropna()))))),
-                                        worst=("ratio", "max"), worse_runs=("worse", "sum"))
-    ok = summary[summary["worse_runs"] == 0]
-    chosen = float(ok["geo_mean"].idxmin()) if not ok.empty else 0.0
-    say(f"dynamics: gain {chosen:g} (geometric mean of the RMS ratio to mpc per gain: "
-        + ", ".join(f"{g:g}: {v:.3f} (worst {w:.3f}, {n} worse)" for g, v, w, n in summary.itertuples()) + ")")
-    return dataclasses.replace(model, gain=chosen), table
+    best, best_geo, summary = (0.0, None), math.inf, []
+    for g, onset in pairs:  # in order: the first of equals wins (gain 0 first)
+        part = table[(table["gain"] == g) & (table["gate_onset"].isna() if onset is None else table["gate_onset"] == onset)]
+        ratio = part["ratio"].dropna()
+        geo = float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else math.inf
+        worse = int(part["worse"].sum())
+        summary.append(f"{g:g}/{'none' if onset is None else f'{onset:g}'}: {geo:.3f} ({worse} worse)")
+        if worse == 0 and geo < best_geo:
+            best, best_geo = (g, onset), geo
+    say(f"dynamics: gain {best[0]:g}, gate onset {best[1]} (geometric mean of the RMS ratio to mpc per "
+        "gain/onset: " + ", ".join(summary) + ")")
+    return dataclasses.replace(model, gain=best[0], gate_onset=best[1] if best[0] else None), table

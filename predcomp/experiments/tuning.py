@@ -30,10 +30,12 @@ import pandas as pd
 
 from predcomp.scenario import Scenario
 
-#: The weights searched: steering-rate weight (1/rad^2 per step) and horizon (steps);
-#: the lateral / heading weights stay at their defaults (only the ratios matter).
+#: The weights searched: steering-rate weight (1/rad^2 per step), horizon and control horizon
+#: (steps; a control horizon longer than the horizon is the horizon: every predicted input
+#: free, no move blocking); the lateral / heading weights stay at their defaults (only the
+#: ratios matter).
 GRID: dict[str, tuple] = {"r_steer_rate": (50.0, 100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 6400.0),
-                          "horizon_steps": (15, 25, 35, 50)}
+                          "horizon_steps": (15, 25, 35, 50), "control_horizon_steps": (10, 50)}
 FAMILIES = ("mpc", "mpc-ideal")
 #: Compensation settings searched (`select_compensation`), none of them 0: the stacks stay
 #: what they are (the paper's u = u_m + Kp e_hat with a gain), only their gains are chosen.
@@ -68,7 +70,13 @@ def tune(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | No
     say = progress or (lambda line: None)
     g = grid or GRID
     keys = list(g)
-    combos = [dict(zip(keys, values)) for values in itertools.product(*(g[k] for k in keys))]
+    combos = []
+    for values in itertools.product(*(g[k] for k in keys)):
+        combo = dict(zip(keys, values))
+        if "control_horizon_steps" in combo and "horizon_steps" in combo:  # as `with_mpc` runs it
+            combo["control_horizon_steps"] = min(combo["control_horizon_steps"], combo["horizon_steps"])
+        if combo not in combos:
+            combos.append(combo)
     tasks = [(f"{family}|{i}", j, family, with_mpc(sc, combo), None)
              for family in FAMILIES for i, combo in enumerate(combos) for j, sc in enumerate(training)]
     tasks.sort(key=lambda t: -t[3].duration_s)
@@ -133,7 +141,7 @@ def settings_from(mpc_chosen: dict[str, dict], compensation: dict, limit_rad: fl
     # only the mismatched MPC's family: the ceilings (`mpc-ideal`, `mpc-true`) share its weights and
     # horizon, so that only the model differs (a ceiling tuned on its own bounds nothing; its own
     # choice stays in the tuning table)
-    families = {f: {k: (int(v) if k == "horizon_steps" else float(v)) for k, v in c.items()}
+    families = {f: {k: (int(v) if k.endswith("_steps") else float(v)) for k, v in c.items()}
                 for f, c in mpc_chosen.items() if c and f == "mpc"}
     return ControllerSettings.build(families, {n: v for n, v in stacks.items() if v})
 
