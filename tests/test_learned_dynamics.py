@@ -110,9 +110,9 @@ def test_targets_of_a_trace_of_the_nominal_model_are_zero():
     assert np.abs(t["steer_actual_rad"]).max() > 0.01  # the trace did steer
 
 
-def _plan(model, z0, ubar, slip_limits_rad=(0.05, 0.05)):
+def _plan(model, z0, ubar):
     n = ubar.size
-    lat = LearnedLateral(model, CFG.dt_s, slip_limits_rad)
+    lat = LearnedLateral(model, CFG.dt_s)
     mpc = LtvMpc(MODEL, CFG, lat)
     Ad, Bd, hz, zbar = np.zeros((n, _NZ, _NZ)), np.zeros((n, _NZ)), np.zeros((n, _NZ)), np.zeros((n + 1, _NZ))
     lat.plan(np.array(mpc._pvals), True, 20.0, 20.0, 0.0, z0, ubar, np.full(n + 1, 0.005), CFG.dt_s, Ad, Bd, hz, zbar)
@@ -143,22 +143,6 @@ def test_gain_zero_is_the_nominal_model(fitted):
     assert np.array_equal(Ad[0], A0) and np.array_equal(Bd[0], B0) and np.array_equal(hz[0], h0)
 
 
-def test_the_slip_gate_keeps_the_residual_out_below_its_onset_and_in_above_it(fitted):
-    """Predicted slip utilisation here is |α| / limit with |α_f| ≈ 0.05 rad on every step: a
-    limit of 1 rad puts it below an onset of 0.25 (the nominal model), 1e-4 rad far above the
-    ramp (the ungated residual), and 0.1 rad (utilisation ≈ 0.5) in the ramp, in between."""
-    z0 = np.array([0.0, 0.0, 0.0, 0.1, 0.01, 0.1, -0.05, 0.06])
-    ubar = np.full(3, 0.06)
-    nominal = _plan(dataclasses.replace(fitted[0], gain=0.0), z0, ubar)
-    ungated = _plan(fitted[0], z0, ubar)
-    gated = dataclasses.replace(fitted[0], gate_onset=0.25)
-    below, above, ramp = (_plan(gated, z0, ubar, (lim, lim)) for lim in (1.0, 1e-4, 0.1))
-    for i in range(4):  # Ad, Bd, hz, zbar
-        assert np.array_equal(below[i], nominal[i]) and np.array_equal(above[i], ungated[i])
-    assert np.abs(ungated[3] - nominal[3]).max() > 1e-4  # the residual does move the plan
-    assert 0.0 < ramp[5].w_horizon.min() and ramp[5].w_horizon.max() < ungated[5].w_horizon.min()
-
-
 def test_trust_rises_where_the_residual_helps_and_fades_where_it_does_not(fitted):
     model = fitted[0]
     pv = _plan(model, np.zeros(_NZ), np.zeros(1))[4]
@@ -172,8 +156,8 @@ def test_trust_rises_where_the_residual_helps_and_fades_where_it_does_not(fitted
             lat.observe(pv, True, 20.0, CFG.dt_s, 20.0, vy + res[0], r + res[1], x[3])
         return lat.trust
 
-    assert feed(LearnedLateral(model, CFG.dt_s, (0.05, 0.05)), True) > 0.99
-    assert feed(LearnedLateral(model, CFG.dt_s, (0.05, 0.05)), False) == 0.0
+    assert feed(LearnedLateral(model, CFG.dt_s), True) > 0.99
+    assert feed(LearnedLateral(model, CFG.dt_s), False) == 0.0
 
 
 def test_the_dither_is_a_held_binary_sequence_on_the_command():

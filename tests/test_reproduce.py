@@ -101,9 +101,11 @@ def test_small_reproduce_writes_the_comparison(small_reproduce):
     assert "## Where compensation helps" in md and "## Results that hold" in md
     table = (out / "readme_table.md").read_text()
     assert table.startswith("MPC settings (tuned on the training runs): `mpc`") and "| condition | group | runs |" in table
-    # the baseline tuning ran on the training runs only, for both families
+    # the baseline tuning ran on the training runs only, for both families, then the
+    # learned-dynamics stack's own settings (the same two weights), which its ceiling shares
     tuning_rows = pd.read_csv(out / "mpc_tuning.csv")
-    assert len(tuning_rows) == 2 * 2 and set(tuning_rows["family"]) == {"mpc", "mpc-ideal"}
+    assert len(tuning_rows) == 3 * 2 and set(tuning_rows["family"]) == {"mpc", "mpc-ideal", "mpc+elm-dynamics"}
+    assert data["mpc_settings"]["mpc-true"] == data["mpc_settings"]["mpc+elm-dynamics"]
     for family in ("mpc", "mpc-ideal"):
         part = tuning_rows[(tuning_rows["family"] == family) & (tuning_rows["unstable_runs"] == 0)]
         best = part.loc[part["mean_rms_lat_err_m"].idxmin(), "r_steer_rate"]

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from predcomp.control.baselines import PurePursuit, Stanley
-from predcomp.control.mpc import MpcConfig, MpcResult, PathTrackingMpc, slip_limits_rad
+from predcomp.control.mpc import MpcConfig, MpcResult, PathTrackingMpc
 from predcomp.control.prediction_model import _exact_step, lateral_prediction_error_m, prediction_error
 from predcomp.errors import UsageError
 from predcomp.road.course import HorizonReference
@@ -599,9 +599,8 @@ def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatc
         if model is None:
             raise UsageError(f"controller '{name}' needs a fitted {DYNAMICS_KIND} model "
                              "(`predcomp.experiments.dynamics.train` fits one)")
-        params = apply_mismatch(true_model, mismatch)
-        return LtvStack(name, LtvMpc(params, config, LearnedLateral(model, config.dt_s,
-                                                                    slip_limits_rad(params, config))), error_reference)
+        return LtvStack(name, LtvMpc(apply_mismatch(true_model, mismatch), config,
+                                     LearnedLateral(model, config.dt_s)), error_reference)
     if name == "mpc-true":
         from predcomp.control.ltv_mpc import LtvMpc, TrueLateral
 

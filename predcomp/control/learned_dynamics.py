@@ -7,9 +7,6 @@
 step of the plan, so it enters through the same per-step matrices as the true-model
 ceiling. g is the model's selected gain; ``w_k = trust · min(1, leverage_ref / leverage_k)``:
 the ridge posterior's leverage ``hᵀ(HᵀH + I/C)⁻¹h`` shrinks it where the data were thin,
-the slip gate (the model's ``gate_onset``) keeps it out of the predicted steps below that
-slip utilisation, where the tuned weights favour the nominal model (a true model tracks
-worse there: `predcomp.experiments.dynamics`),
 and the online trust ``clip(1 - EWMA|e1|² / EWMA|e0|², 0, 1)`` (e0 = x_next - F_d, e1 =
 e0 - r, realised one-step errors of the lateral rows, normalised by the residual's scale)
 fades it where it has not been helping lately. This module also computes the training
@@ -103,11 +100,8 @@ def _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res,
 
 @numba.njit(cache=True)
 def _plan_learned(pv, lag, vx, vxt, yaw0, z0, ubar, kappa, dt, W, bias, beta, in_mean, in_scale, out_mean,
-                  out_scale, cov, lev_ref, weight, gate, Ad, Bd, hz, zbar, w_out):
-    """`predcomp.control.ltv_mpc._plan_true` with F_d + w_k r in place of the true lateral rows.
-    gate = (onset, full, front slip limit, rear slip limit): w_k ramps from 0 at the predicted
-    step's slip utilisation ``onset`` to full at ``full`` (onset < 0: no gate); it is held
-    constant in the linearisation."""
+                  out_scale, cov, lev_ref, weight, Ad, Bd, hz, zbar, w_out):
+    """`predcomp.control.ltv_mpc._plan_true` with F_d + w_k r in place of the true lateral rows."""
     n = ubar.shape[0]
     res = np.empty(2)
     jr = np.empty((2, 4))
@@ -123,9 +117,6 @@ def _plan_learned(pv, lag, vx, vxt, yaw0, z0, ubar, kappa, dt, W, bias, beta, in
         x[0], x[1], x[2], x[3] = vx, z[_VY], z[_R], delta
         lev = _elm(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jr)
         w = weight * min(1.0, lev_ref / max(lev, 1e-300))
-        if gate[0] >= 0.0:
-            rho = max(abs(delta - (z[_VY] + pv[2] * z[_R]) / vxt) / gate[2], abs((pv[3] * z[_R] - z[_VY]) / vxt) / gate[3])
-            w *= min(1.0, max(0.0, (rho - gate[0]) / (gate[1] - gate[0])))
         w_out[k] = w
         if w != 0.0:
             for o in range(2):
@@ -158,17 +149,11 @@ class LearnedLateral:
         The fitted residual (its ``gain`` multiplies everything).
     dt_s
         Control period, s (the trust's averaging).
-    slip_limits_rad
-        The MPC's envelope slip limits (front, rear), rad: the gate's units.
     """
 
-    def __init__(self, model: DynamicsResidual, dt_s: float, slip_limits_rad: tuple[float, float]):
-        from predcomp.control.compensator import GATE_RAMP
-
+    def __init__(self, model: DynamicsResidual, dt_s: float):
         self.model = model
         m = model
-        onset = -1.0 if m.gate_onset is None else float(m.gate_onset)
-        self._gate = np.array([onset, onset + GATE_RAMP, *slip_limits_rad], dtype=float)
         self._arrays = (np.ascontiguousarray(m.weights), np.ascontiguousarray(m.biases), np.ascontiguousarray(m.beta),
                         m.inputs.mean.astype(float), m.inputs.scale.astype(float), m.outputs.mean.astype(float),
                         m.outputs.scale.astype(float), np.ascontiguousarray(np.linalg.cholesky(m.cov).T))
@@ -195,14 +180,13 @@ class LearnedLateral:
         if self.w_horizon.size != ubar.size:
             self.w_horizon = np.zeros(ubar.size)
         _plan_learned(pv, lag, vx, vxt, yaw0, z0, ubar, kappa, dt_s, *self._arrays, self.model.leverage_ref,
-                      self.model.gain * self.trust, self._gate, Ad, Bd, hz, zbar, self.w_horizon)
+                      self.model.gain * self.trust, Ad, Bd, hz, zbar, self.w_horizon)
 
     def one_step(self, pv, lag, vx, vxt, yaw0, z0, u, kappa0, dt_s) -> np.ndarray:
         """The QP's own one-step prediction (F_d + w r, `_plan_learned` over one step)."""
         Ad, Bd, hz, zbar = np.zeros((1, _NZ, _NZ)), np.zeros((1, _NZ)), np.zeros((1, _NZ)), np.zeros((2, _NZ))
         _plan_learned(pv, lag, vx, vxt, yaw0, z0, np.array([u]), np.array([kappa0, kappa0]), dt_s, *self._arrays,
-                      self.model.leverage_ref, self.model.gain * self.trust, self._gate, Ad, Bd, hz, zbar,
-                      np.zeros(1))
+                      self.model.leverage_ref, self.model.gain * self.trust, Ad, Bd, hz, zbar, np.zeros(1))
         return zbar[1].copy()
 
     def observe(self, pv, lag, vxt, dt_s, vx, vy, r, delta) -> None:

@@ -2,8 +2,9 @@
 
 A settings file (TOML) holds what tuning chooses (`predcomp tune`,
 `predcomp.experiments.tuning`): per controller *family* the MPC's weights and horizons
-(``[families.mpc]`` for the mismatched MPC, every stack built on it and the ceilings,
-which share its weights; another family only where a file names one), and per
+(``[families.mpc]`` for the mismatched MPC, every stack built on it and ``mpc-ideal``,
+which share its weights; another family only where a file names one: `predcomp tune`
+writes one for ``mpc+elm-dynamics`` and its ceiling ``mpc-true``), and per
 compensated *stack* its gains and slip-gate onsets (``[stacks."mpc+elm"]``). This
 module owns reading, writing and applying it: `load_settings` validates a file into a
 frozen `ControllerSettings`, `dumps` writes one, and `resolve` gives the MPC
@@ -81,7 +82,9 @@ class ControllerSettings:
         return dict(dict(self.stacks).get(name, ()))
 
     def family_of(self, controller: str) -> str | None:
-        """The family whose MPC settings ``controller`` runs with (None: no MPC)."""
+        """The family whose MPC settings ``controller`` runs with (None: no MPC); a dithered
+        stack (``+prbs``) runs with its stack's."""
+        controller = controller.removesuffix("+prbs")
         if controller in GEOMETRIC:
             return None
         if controller in dict(self.families):

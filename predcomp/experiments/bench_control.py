@@ -294,6 +294,7 @@ def dynamics_step(repeats: int = 3, speed_mps: float = 75.0 / 3.6) -> dict[str, 
     from predcomp.control.controllers import DYNAMICS_KIND, make_controller
     from predcomp.control.learned_dynamics import residual_targets
     from predcomp.control.mpc import MpcConfig
+    from predcomp.control.settings import DEFAULT_SETTINGS_FILE, load_settings
     from predcomp.learning.dynamics import INPUTS, TARGETS, fit_dynamics_residual
     from predcomp.vehicle import vehicles
     from predcomp.vehicle.bicycle import ModelMismatch, apply_mismatch
@@ -301,7 +302,8 @@ def dynamics_step(repeats: int = 3, speed_mps: float = 75.0 / 3.6) -> dict[str, 
     veh = vehicles.preset("d_class_sedan")
     params = vehicles.bicycle_params(veh)
     mismatch = ModelMismatch(cg_shift_m=0.25, cornering_stiffness_scale=1.3)
-    cfg = MpcConfig(horizon_steps=35, r_steer_rate=800.0)
+    shipped = load_settings(DEFAULT_SETTINGS_FILE)
+    cfg = MpcConfig(**shipped.family(shipped.family_of("mpc+elm-dynamics")))
     seconds = 180.0 / speed_mps
 
     def stack(name: str, est=None):
@@ -314,7 +316,8 @@ def dynamics_step(repeats: int = 3, speed_mps: float = 75.0 / 3.6) -> dict[str, 
     t = residual_targets(pd.concat(tables, ignore_index=True), apply_mismatch(params, mismatch), cfg)
     model = fit_dynamics_residual(t[list(INPUTS)].to_numpy(float), t[list(TARGETS)].to_numpy(float),
                                   t["run"].to_numpy(), hidden_grid=(80,), c_grid=(10.0,))
-    out: dict[str, Any] = {"hidden_nodes": model.n_hidden, "horizon_steps": cfg.horizon_steps}
+    out: dict[str, Any] = {"hidden_nodes": model.n_hidden, "horizon_steps": cfg.horizon_steps,
+                           "control_horizon_steps": cfg.control_horizon_steps, "r_steer_rate": cfg.r_steer_rate}
     for name, est in (("mpc+elm-dynamics", {DYNAMICS_KIND: model}), ("mpc-true", None)):
         ms = []
         for _ in range(repeats):

@@ -10,20 +10,25 @@ on training scenarios only:
   (`predcomp.control.learned_dynamics.residual_targets`);
 - DAgger (`DAGGER_ITERATIONS`): the dithered stack itself on the same scenarios, its rows
   added (``<run>@dagger<i>``, grouped with ``<run>`` in the folds), refit;
-- the gain and the slip gate's onset (`select_gain`): every pair of `GAINS` (zero among
-  them) and `GATE_ONSETS` (None: no gate), each run on every training scenario without
-  dither, paired with ``mpc``; the smallest geometric mean of the RMS ratio among the pairs
-  with no training run worse than ``mpc`` (by more than `HARM_TOL`; gain zero when none
-  qualifies). The gate is there because the tuned weights favour the nominal model's
-  errors on the mild manoeuvres: the true-model ceiling ``mpc-true`` at those weights
-  tracks `train_dlc_half_55kmh` 9 % worse than ``mpc``, while with every predicted input
-  free (no move blocking) it tracks better than ``mpc-ideal`` and ``mpc`` on every DLC
-  tried; the tuning keeps the move blocking (`predcomp.experiments.tuning.GRID`).
+- its own MPC settings (`tune_family`, `predcomp tune`'s last step): `FAMILY_GRID` at gain 1
+  on the training scenarios, the smallest geometric mean RMS among the settings with no
+  unstable run and no run worse than ``mpc`` (else ``mpc``'s). A better model needs other
+  settings: the tuned ``mpc`` blocks the moves after 10 of its 35 predicted steps (the
+  input held from there), which suits its mismatched model, and with that blocking the
+  true-model ceiling ``mpc-true`` tracks the milder DLCs worse than ``mpc``; with every
+  predicted input free it tracks every DLC better than ``mpc`` and ``mpc-ideal``
+  (`benchmarks/dynamics_perturbed.py --control-horizon 35`). ``mpc-true`` runs at the
+  stack's settings, so that only the model differs;
+- the gain (`select_gain`): `GAINS`, zero among them, each run on every training scenario
+  without dither at the stack's settings, paired with ``mpc`` at its own; the smallest
+  geometric mean of the RMS ratio among the gains with no training run worse than ``mpc``
+  (by more than `HARM_TOL`; zero when none qualifies).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -34,6 +39,7 @@ import pandas as pd
 from predcomp.control.controllers import DYNAMICS_KIND
 from predcomp.control.learned_dynamics import residual_targets
 from predcomp.learning.dynamics import INPUTS, TARGETS, DynamicsResidual, fit_dynamics_residual
+from predcomp.experiments.tuning import with_mpc
 from predcomp.scenario import Scenario
 from predcomp.vehicle.bicycle import apply_mismatch
 from predcomp.vehicle.vehicles import bicycle_params
@@ -43,8 +49,10 @@ logger = logging.getLogger(__name__)
 STACK = "mpc+elm-dynamics"
 DAGGER_ITERATIONS = 1
 GAINS = (0.0, 0.25, 0.5, 0.75, 1.0)
-#: Slip utilisations from which the residual acts (`DynamicsResidual.gate_onset`; None: everywhere).
-GATE_ONSETS = (None, 0.25, 0.5, 0.75, 1.0)
+#: The stack's own MPC settings searched (`tune_family`): `predcomp.experiments.tuning.GRID`'s
+#: steering-rate weights and control horizons, at the tuned ``mpc``'s horizon.
+FAMILY_GRID: dict[str, tuple] = {"r_steer_rate": (200.0, 400.0, 800.0, 1600.0, 3200.0),
+                                 "control_horizon_steps": (10, 50)}
 #: A training run counts as worse than ``mpc`` past this share of its RMS error (and 0.1 mm).
 HARM_TOL = 0.02
 HARM_FLOOR_M = 1e-4
@@ -71,61 +79,93 @@ def fit(rows: pd.DataFrame, seed: int = 0) -> DynamicsResidual:
 
 
 def train(training: list[Scenario], seed: int = 0, iterations: int = DAGGER_ITERATIONS,
-          progress: Callable[[str], None] | None = None) -> tuple[DynamicsResidual, pd.DataFrame]:
-    """Dithered data, then ``iterations`` DAgger rounds; the model (gain 1) and its rows."""
+          progress: Callable[[str], None] | None = None,
+          family: dict | None = None) -> tuple[DynamicsResidual, pd.DataFrame]:
+    """Dithered data, then ``iterations`` DAgger rounds; the model (gain 1) and its rows.
+    ``family``: the stack's MPC settings for its DAgger runs (None: the scenarios' own)."""
     say = progress or (lambda line: None)
     say(f"dynamics: mpc+prbs on {len(training)} training scenarios")
     rows = targets_of(training, "mpc+prbs")
     model = fit(rows, seed)
+    own = [with_mpc(sc, family or {}) for sc in training]
     for i in range(1, iterations + 1):
         say(f"dynamics: DAgger {i}, {STACK}+prbs on {len(training)} training scenarios")
-        more = targets_of(training, f"{STACK}+prbs", {DYNAMICS_KIND: model}, suffix=f"@dagger{i}")
+        more = targets_of(own, f"{STACK}+prbs", {DYNAMICS_KIND: model}, suffix=f"@dagger{i}")
         rows = pd.concat([rows, more], ignore_index=True)
         model = fit(rows, seed)
     return model, rows
 
 
-def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[float, ...] = GAINS,
-                progress: Callable[[str], None] | None = None, harm_reference: str = "mpc",
-                onsets: tuple[float | None, ...] = GATE_ONSETS) -> tuple[DynamicsResidual, pd.DataFrame]:
-    """The model with the selected gain and gate onset, and the table of every pair's training RMS ratios.
+def worse_than(rms_m: pd.Series, reference_m: pd.Series) -> pd.Series:
+    """Runs worse than the reference by more than `HARM_TOL` of its RMS error (and `HARM_FLOOR_M`)."""
+    return rms_m - reference_m > np.maximum(HARM_TOL * reference_m, HARM_FLOOR_M)
 
-    ``harm_reference="mpc"``: a run is worse when it is worse than ``mpc`` (the rule as
-    stated). ``"ceiling"``: worse than both ``mpc`` and the true-model ceiling ``mpc-true`` at
-    the same weights (where a perfect model tracks worse than ``mpc``, the weights, not the
-    model, make the difference; measured on `train_dlc_half_55kmh`: ceiling +9 % RMS).
+
+def tune_family(training: list[Scenario], model: DynamicsResidual, workers: int = 2,
+                grid: dict[str, tuple] | None = None,
+                progress: Callable[[str], None] | None = None) -> pd.DataFrame:
+    """The stack at gain 1 on every training scenario for each setting of ``grid`` (`FAMILY_GRID`,
+    the horizon the scenarios' own), and ``mpc`` as they are; one row per setting: the geometric
+    mean, mean and max RMS, unstable runs and runs worse than ``mpc`` (`worse_than`).
+    `predcomp.experiments.tuning.choose_mpc` picks from it."""
+    from predcomp.experiments.robust import map_tasks, run_task
+
+    say = progress or (lambda line: None)
+    g = grid or FAMILY_GRID
+    keys = list(g)
+    horizon = int(training[0].mpc.horizon_steps)
+    combos = []
+    for values in itertools.product(*(g[k] for k in keys)):  # as `with_mpc` runs them
+        combo = {"horizon_steps": horizon, **dict(zip(keys, values))}
+        combo["control_horizon_steps"] = min(combo.get("control_horizon_steps",
+                                                       training[0].mpc.control_horizon_steps), horizon)
+        if combo not in combos:
+            combos.append(combo)
+    est = {DYNAMICS_KIND: dataclasses.replace(model, gain=1.0)}
+    tasks = [("mpc", j, "mpc", sc, None) for j, sc in enumerate(training)]
+    tasks += [(str(i), j, STACK, with_mpc(sc, combo), est) for i, combo in enumerate(combos)
+              for j, sc in enumerate(training)]
+    say(f"tune: {len(combos)} settings of {STACK} x {len(training)} training runs")
+    rows = pd.DataFrame(map_tasks(run_task, tasks, workers, say, "tune"))
+    base = rows[rows["condition"] == "mpc"].set_index("run")["rms_lat_err_m"]
+    out = []
+    for i, combo in enumerate(combos):
+        part = rows[rows["condition"] == str(i)].set_index("run")
+        rms = part["rms_lat_err_m"]
+        out.append({"family": STACK, **combo, "gmean_rms_lat_err_m": float(np.exp(np.mean(np.log(np.maximum(rms.to_numpy(float), 1e-9))))),
+                    "mean_rms_lat_err_m": float(rms.mean()), "max_rms_lat_err_m": float(rms.max()),
+                    "unstable_runs": int((~part["stable"].astype(bool)).sum()),
+                    "worse_runs": int(worse_than(rms, base.loc[rms.index]).sum())})
+    return pd.DataFrame(out)
+
+
+def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[float, ...] = GAINS,
+                progress: Callable[[str], None] | None = None,
+                family: dict | None = None) -> tuple[DynamicsResidual, pd.DataFrame]:
+    """The model with the selected gain, and the table of every gain's training RMS ratios.
+
+    ``family``: the stack's MPC settings (None: the scenarios' own); ``mpc`` runs the
+    scenarios as they are. A run is worse when it is worse than ``mpc`` (`worse_than`).
     """
     from predcomp.experiments.runs import run_metrics
 
     say = progress or (lambda line: None)
     if 0.0 not in gains:
         raise ValueError("the gain candidates must include 0")
-    if harm_reference not in ("mpc", "ceiling"):
-        raise ValueError(f"harm_reference must be 'mpc' or 'ceiling', got {harm_reference!r}")
     base = {sc.name: run_metrics(sc, "mpc", {})["rms_lat_err_m"] for sc in training}
-    bound = dict(base) if harm_reference == "mpc" else {
-        sc.name: max(base[sc.name], run_metrics(sc, "mpc-true", {})["rms_lat_err_m"]) for sc in training}
-    pairs = [(float(g), o) for g in gains for o in (onsets if g != 0.0 else (None,))]  # gain 0: one run
     rows = []
-    for g, onset in pairs:
-        est = {DYNAMICS_KIND: dataclasses.replace(model, gain=g, gate_onset=onset)}
+    for g in gains:
+        est = {DYNAMICS_KIND: dataclasses.replace(model, gain=float(g))}
         for sc in training:
-            rms = run_metrics(sc, STACK, est)["rms_lat_err_m"]
-            rows.append({"gain": g, "gate_onset": onset, "run": sc.name, "rms_lat_err_m": rms,
-                         "mpc_rms_lat_err_m": base[sc.name], "bound_rms_lat_err_m": bound[sc.name],
+            rms = run_metrics(with_mpc(sc, family or {}), STACK, est)["rms_lat_err_m"]
+            rows.append({"gain": g, "run": sc.name, "rms_lat_err_m": rms, "mpc_rms_lat_err_m": base[sc.name],
                          "ratio": rms / base[sc.name] if base[sc.name] > 0 else math.nan})
     table = pd.DataFrame(rows)
-    table["worse"] = (table["rms_lat_err_m"] - table["bound_rms_lat_err_m"]
-                      > np.maximum(HARM_TOL * table["bound_rms_lat_err_m"], HARM_FLOOR_M))
-    best, best_geo, summary = (0.0, None), math.inf, []
-    for g, onset in pairs:  # in order: the first of equals wins (gain 0 first)
-        part = table[(table["gain"] == g) & (table["gate_onset"].isna() if onset is None else table["gate_onset"] == onset)]
-        ratio = part["ratio"].dropna()
-        geo = float(np.exp(np.mean(np.log(ratio)))) if len(ratio) else math.inf
-        worse = int(part["worse"].sum())
-        summary.append(f"{g:g}/{'none' if onset is None else f'{onset:g}'}: {geo:.3f} ({worse} worse)")
-        if worse == 0 and geo < best_geo:
-            best, best_geo = (g, onset), geo
-    say(f"dynamics: gain {best[0]:g}, gate onset {best[1]} (geometric mean of the RMS ratio to mpc per "
-        "gain/onset: " + ", ".join(summary) + ")")
-    return dataclasses.replace(model, gain=best[0], gate_onset=best[1] if best[0] else None), table
+    table["worse"] = worse_than(table["rms_lat_err_m"], table["mpc_rms_lat_err_m"])
+    summary = table.groupby("gain").agg(geo_mean=("ratio", lambda r: float(np.exp(np.mean(np.log(r.dropna()))))),
+                                        worst=("ratio", "max"), worse_runs=("worse", "sum"))
+    ok = summary[summary["worse_runs"] == 0]
+    chosen = float(ok["geo_mean"].idxmin()) if not ok.empty else 0.0
+    say(f"dynamics: gain {chosen:g} (geometric mean of the RMS ratio to mpc per gain: "
+        + ", ".join(f"{g:g}: {v:.3f} (worst {w:.3f}, {n} worse)" for g, v, w, n in summary.itertuples()) + ")")
+    return dataclasses.replace(model, gain=chosen), table

@@ -161,7 +161,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
 
-    chosen: dict[str, dict] = {"mpc": {}, "mpc-ideal": {}}
+    chosen: dict[str, dict] = {"mpc": {}, "mpc-ideal": {}, dynamics.STACK: {}, tuning.CEILING: {}}
     compensation = dict(s.compensator) if s.compensator is not None else None
 
     def with_spec(sc: Scenario) -> Scenario:
@@ -171,10 +171,11 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
         return dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, **compensation))
 
     def for_controller(sc: Scenario, ctrl: str) -> Scenario:
-        # every MPC at the tuned `mpc`'s weights and horizon, the ceilings (`mpc-ideal`,
-        # `mpc-true`) included: a ceiling tuned on its own bounds nothing (its own tuning
-        # stays in the tuning table)
-        return sc
+        # every MPC at the tuned `mpc`'s weights and horizons, `mpc-ideal` included (a ceiling
+        # tuned on its own bounds nothing; its own tuning stays in the tuning table), but the
+        # learned-dynamics stack and its ceiling `mpc-true` at the stack's own
+        family = chosen.get(ctrl.removesuffix("+prbs"))
+        return tuning.with_mpc(sc, family) if ctrl in (dynamics.STACK, tuning.CEILING) and family else sc
 
     # the chain chooses (or reads from ``s.settings_file``) its own settings and applies them
     # itself: no settings file is in force in its runs
@@ -223,7 +224,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     residual_table, models[residual.KIND], dagger_history = residual.dagger(training, train_df, s.train,
                                                                           progress=say)
     save_model(out / f"{residual.KIND}.npz", models[residual.KIND])
-    dyn_model = _dynamics(training, s.train.seed, say)
+    dyn_model = _dynamics(training, s.train.seed, say, chosen[dynamics.STACK])
     closed_models = {**models, DYNAMICS_KIND: dyn_model}  # the estimation rows below are the error estimators'
     inv_settings = dataclasses.replace(s.train, feature_set="invariant")
     inv_models = {k: f.model for k, f in fit_final(train_df, inv_settings, kinds=("elm", "linear")).items()}
@@ -360,7 +361,8 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     result["dynamics"] = {"gain": dyn_model.gain, "hidden_nodes": dyn_model.n_hidden, "c": dyn_model.c,
                           **dyn_model.meta}
     robust_rows, conditions = _robust(s, training, {"paper": train_df, "residual": residual_table,
-                                                    "dynamics": dyn_model}, say, with_spec, for_controller)
+                                                    "dynamics": dyn_model}, say, with_spec, for_controller,
+                                    chosen[dynamics.STACK])
     result["mpc_settings"] = {family: {k: getattr(tuning.with_mpc(next(iter(tests.values())), v).mpc, k)
                                        for k in tuning.GRID} for family, v in chosen.items()} if tests else {}
     if not robust_rows.empty:
@@ -412,8 +414,9 @@ def _settings_line(settings: dict[str, dict]) -> str:
     def text(family: str) -> str:
         return ", ".join(f"{k} = {v:g}" for k, v in settings.get(family, {}).items())
     return (f"MPC settings (tuned on the training runs): `mpc` and every compensated stack {text('mpc')}; "
-            f"`mpc-ideal` {text('mpc')}. `mpc-true` the same: the ceilings share the weights and horizon "
-            f"(the tuning's own choice for `mpc-ideal`: {text('mpc-ideal') or 'its defaults'}).")
+            f"`mpc-ideal` {text('mpc')}. `{dynamics.STACK}` and its ceiling `{tuning.CEILING}` "
+            f"{text(dynamics.STACK) or text('mpc')}: a ceiling shares the weights and horizons of what it "
+            f"bounds (the tuning's own choice for `mpc-ideal`: {text('mpc-ideal') or 'its defaults'}).")
 
 
 def _compensation_line(compensation: dict | None) -> str:
@@ -426,9 +429,10 @@ def _compensation_line(compensation: dict | None) -> str:
 
 
 def _robust(s: ReproduceSettings, training: list[Scenario], default_tables: dict,
-            say, with_spec, for_controller) -> tuple[pd.DataFrame, tuple]:
+            say, with_spec, for_controller, family: dict | None = None) -> tuple[pd.DataFrame, tuple]:
     """The perturbed runs of every robust condition; other vehicles get their own training
-    tables (the MPC alone, then the residual stack's DAgger on that vehicle)."""
+    tables (the MPC alone, then the residual stack's DAgger and the learned-dynamics stack's
+    residual at its MPC settings ``family`` on that vehicle)."""
     from predcomp.vehicle.vehicles import DEFAULT_PRESET
 
     conditions = robust.default_conditions() if s.robust_conditions is None else tuple(s.robust_conditions)
@@ -441,17 +445,18 @@ def _robust(s: ReproduceSettings, training: list[Scenario], default_tables: dict
         paper, _ = collect(on_vehicle)
         aggregated, _, _ = residual.dagger(on_vehicle, paper, s.train, progress=say)
         tables[name] = {"paper": paper, "residual": aggregated,
-                        "dynamics": _dynamics(on_vehicle, s.train.seed, say)}
+                        "dynamics": _dynamics(on_vehicle, s.train.seed, say, family)}
     runs = robust.perturbations(s.robust_runs, s.train.seed)
     return robust.run_conditions(conditions, tables, s.train, runs, s.workers, say,
                                  adjust=lambda sc, ctrl: for_controller(with_spec(sc), ctrl)), conditions
 
 
-def _dynamics(training: list[Scenario], seed: int, say):
-    """The learned-dynamics stack's residual on these training runs, its gain selected
-    (`predcomp.experiments.dynamics`: dithered data, DAgger, the gain with zero among the candidates)."""
-    model, _ = dynamics.train(training, seed, progress=say)
-    return dynamics.select_gain(training, model, progress=say)[0]
+def _dynamics(training: list[Scenario], seed: int, say, family: dict | None):
+    """The learned-dynamics stack's residual on these training runs, its gain selected at its MPC
+    settings ``family`` (`predcomp.experiments.dynamics`: dithered data, DAgger, the gain with
+    zero among the candidates)."""
+    model, _ = dynamics.train(training, seed, progress=say, family=family)
+    return dynamics.select_gain(training, model, progress=say, family=family)[0]
 
 
 def _with_kp_multiple(sc: Scenario, multiple: float) -> Scenario:
@@ -608,9 +613,9 @@ def markdown(r: dict, comparison_rows: list[dict], runs: pd.DataFrame, sweep_row
                   "reduction against the MPC alone [10th, 90th percentile], + = better; every run counts, "
                   "unstable ones with their error. All stacks in `paper_comparison.json` → `robust`.", "",
                   robust.markdown_table(r["robust"], conditions,
-                                        ("mpc-ideal", "mpc+elm", "mpc+bp", "mpc+linear", "mpc+elm-model",
-                                         "mpc+linear-model", "mpc+elm-residual", "mpc+oracle",
-                                         "mpc+oracle-model")),
+                                        ("mpc-ideal", "mpc-true", "mpc+elm", "mpc+bp", "mpc+linear",
+                                         "mpc+elm-model", "mpc+linear-model", "mpc+elm-residual",
+                                         "mpc+elm-dynamics", "mpc+oracle", "mpc+oracle-model")),
                   "", "| target (medians) | reached | measured |", "|---|---|---|"]
         for name, t in r["robust_targets"].items():
             measured = ", ".join(f"{k} = {_f(v, '.3g') if isinstance(v, float) else v}"

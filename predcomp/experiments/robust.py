@@ -358,8 +358,8 @@ def _cell(d: dict) -> str:
 
 
 def markdown_table(robust: dict, conditions: tuple[Condition, ...],
-                   controllers: tuple[str, ...] = ("mpc-ideal", "mpc+elm", "mpc+elm-model", "mpc+elm-residual",
-                                                   "mpc+oracle")) -> str:
+                   controllers: tuple[str, ...] = ("mpc-ideal", "mpc-true", "mpc+elm", "mpc+elm-model",
+                                                   "mpc+elm-residual", "mpc+elm-dynamics", "mpc+oracle")) -> str:
     """Conditions (rows) x controllers: the MPC's median RMS, then each stack's median RMS
     reduction [10th, 90th percentile] over the perturbed runs (+ = better)."""
     lines = ["| condition | group | runs | `mpc` RMS over the manoeuvre, median [p10, p90] (m) | "

@@ -37,6 +37,8 @@ from predcomp.scenario import Scenario
 GRID: dict[str, tuple] = {"r_steer_rate": (50.0, 100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 6400.0),
                           "horizon_steps": (15, 25, 35, 50), "control_horizon_steps": (10, 50)}
 FAMILIES = ("mpc", "mpc-ideal")
+#: The true-model ceiling: it runs at the learned-dynamics stack's settings.
+CEILING = "mpc-true"
 #: Compensation settings searched (`select_compensation`), none of them 0: the stacks stay
 #: what they are (the paper's u = u_m + Kp e_hat with a gain), only their gains are chosen.
 KP_SCALES = (0.125, 0.25, 0.5, 1.0, 2.0)
@@ -97,20 +99,30 @@ def tune(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | No
 
 
 def choose_mpc(table: pd.DataFrame, keys: list[str] | None = None) -> dict[str, dict]:
-    """Per family, the setting of ``table`` (`tune`'s) with the smallest geometric mean RMS
-    among those with no unstable run (the first of equals, in the table's order)."""
+    """Per family of ``table`` (`tune`'s and `predcomp.experiments.dynamics.tune_family`'s rows),
+    the setting with the smallest geometric mean RMS among those with no unstable run and no
+    run worse than ``mpc`` (``worse_runs``, where the table has it), the first of equals in
+    the table's order. The learned-dynamics stack with no such setting takes ``mpc``'s, and
+    its ceiling ``mpc-true`` always takes the stack's: only the model differs."""
+    from predcomp.experiments.dynamics import STACK
+
     keys = keys or list(GRID)
     chosen: dict[str, dict] = {}
-    for family in FAMILIES:
+    for family in dict.fromkeys([*FAMILIES, *table["family"]]):
         best, best_cost = None, math.inf
         part = table[table["family"] == family]
+        harmless = part["worse_runs"].fillna(0) == 0 if "worse_runs" in part else pd.Series(True, part.index)
+        searched = [k for k in keys if k in part and part[k].notna().all()]  # a grid may search fewer keys
         for i in range(len(part)):
             cost = float(part["gmean_rms_lat_err_m"].iloc[i])
-            if int(part["unstable_runs"].iloc[i]) == 0 and cost < best_cost:
-                best = {k: (int(part[k].iloc[i]) if part[k].dtype.kind in "iu" else float(part[k].iloc[i]))
-                        for k in keys}
+            if int(part["unstable_runs"].iloc[i]) == 0 and harmless.iloc[i] and cost < best_cost:
+                best = {k: (int(part[k].iloc[i]) if k.endswith("_steps") else float(part[k].iloc[i]))
+                        for k in searched}
                 best_cost = cost
         chosen[family] = best or {}
+    if STACK in chosen:
+        chosen[STACK] = chosen[STACK] or dict(chosen.get("mpc", {}))
+        chosen[CEILING] = dict(chosen[STACK])
     return chosen
 
 
@@ -138,18 +150,20 @@ def settings_from(mpc_chosen: dict[str, dict], compensation: dict, limit_rad: fl
         values.setdefault("limit_rad", float(limit_rad))
     stacks = {name: {k: values[k] for k in MODE_KEYS[mode] if k in values}
               for name, (_, mode) in COMPENSATED.items()}
-    # only the mismatched MPC's family: the ceilings (`mpc-ideal`, `mpc-true`) share its weights and
-    # horizon, so that only the model differs (a ceiling tuned on its own bounds nothing; its own
-    # choice stays in the tuning table)
+    # the mismatched MPC's family (`mpc-ideal` shares it, so that only the model differs: tuned
+    # on its own it bounds nothing, and its own choice stays in the tuning table), and the
+    # learned-dynamics stack's with its ceiling `mpc-true`
     families = {f: {k: (int(v) if k.endswith("_steps") else float(v)) for k, v in c.items()}
-                for f, c in mpc_chosen.items() if c and f == "mpc"}
+                for f, c in mpc_chosen.items() if c and f != "mpc-ideal"}
     return ControllerSettings.build(families, {n: v for n, v in stacks.items() if v})
 
 
 def tune_settings(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | None = None,
                   progress: Callable[[str], None] | None = None) -> tuple[object, pd.DataFrame, pd.DataFrame]:
     """`predcomp tune`: the baselines (`tune`), then the compensation for the tuned MPC
-    (`select_compensation`), as settings.
+    (`select_compensation`), then the learned-dynamics stack's own MPC settings at gain 1 with
+    a residual trained at the tuned MPC's (`predcomp.experiments.dynamics.tune_family`), as
+    settings.
 
     The training scenarios run with their own values only (no settings file in force), so
     the grid's values are what runs.
@@ -160,27 +174,35 @@ def tune_settings(training: list[Scenario], workers: int = 2, grid: dict[str, tu
     """
     from predcomp.control.compensator import DEFAULT_LIMIT_RAD
 
+    from predcomp.experiments import dynamics
+
     training = [dataclasses.replace(sc, settings=None) for sc in training]
     mpc_table, mpc_chosen = tune(training, workers, grid, progress)
     tuned = [with_mpc(sc, mpc_chosen.get("mpc", {})) for sc in training]
     comp_table, compensation = select_compensation(tuned, workers, progress)
-    return settings_from(mpc_chosen, compensation, DEFAULT_LIMIT_RAD), mpc_table, comp_table
+    model, _ = dynamics.train(tuned, progress=progress)
+    family_grid = None if grid is None else {k: v for k, v in grid.items() if k in dynamics.FAMILY_GRID}
+    mpc_table = pd.concat([mpc_table, dynamics.tune_family(tuned, model, workers, family_grid, progress)],
+                          ignore_index=True)
+    return settings_from(choose_mpc(mpc_table), compensation, DEFAULT_LIMIT_RAD), mpc_table, comp_table
 
 
 def markdown(table: pd.DataFrame, chosen: dict[str, dict], defaults: dict) -> list[str]:
     """The tuning table: mean RMS over the training runs per setting, the choice marked."""
-    keys = list(GRID)
+    keys = [k for k in GRID if k in table]
     lines = ["", "## Baseline tuning (training manoeuvres only)", "",
              "Every setting on every training run; each family takes the smallest geometric mean of "
-             "the runs' RMS lateral error among the settings with no unstable run. Defaults before "
+             "the runs' RMS lateral error among the settings with no unstable run (the learned-dynamics "
+             "stack, at gain 1: and no run worse than `mpc`; `mpc-true` takes its setting). Defaults before "
              f"tuning: {', '.join(f'{k} = {defaults[k]:g}' for k in keys)}.", "",
              "| family | " + " | ".join(keys) + " | geometric mean RMS (m) | mean RMS (m) | max RMS (m) | "
-             "unstable | chosen |", "|---|" + "---|" * (len(keys) + 5)]
+             "unstable | worse than `mpc` | chosen |", "|---|" + "---|" * (len(keys) + 6)]
     for _, r in table.iterrows():
-        mark = "**yes**" if all(chosen.get(r["family"], {}).get(k) == r[k] for k in keys) else ""
+        mark = "**yes**" if all(chosen.get(r["family"], {}).get(k) == r[k] for k in keys if pd.notna(r[k])) else ""
+        worse = "" if pd.isna(r.get("worse_runs", math.nan)) else f"{int(r['worse_runs'])}"
         lines.append(f"| {r['family']} | " + " | ".join(f"{r[k]:g}" for k in keys)
                      + f" | {r['gmean_rms_lat_err_m']:.4f} | {r['mean_rms_lat_err_m']:.4f} | "
-                     f"{r['max_rms_lat_err_m']:.4f} | {r['unstable_runs']} | {mark} |")
+                     f"{r['max_rms_lat_err_m']:.4f} | {r['unstable_runs']} | {worse} | {mark} |")
     return lines
 
 

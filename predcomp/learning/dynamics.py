@@ -72,11 +72,6 @@ class DynamicsResidual:
     gain
         Multiplier of the whole residual in the MPC (selected on the training runs, 0 among
         the candidates).
-    gate_onset
-        Slip utilisation (max over the axles of |α| / α_max of the MPC's envelope) from which
-        the residual acts at each predicted step: 0 up to it, in full from ``gate_onset +
-        predcomp.control.compensator.GATE_RAMP``, linear in between; None: everywhere.
-        Selected with the gain on the training runs.
     meta
         Training summary (rows, runs, validation scores).
     """
@@ -94,7 +89,6 @@ class DynamicsResidual:
     c: float
     n_hidden: int
     gain: float = 1.0
-    gate_onset: float | None = None
     meta: dict = field(default_factory=dict)
 
     def hidden(self, x: np.ndarray) -> np.ndarray:
