@@ -580,7 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="controller stack (repeatable; default mpc): " + ", ".join(CONTROLLER_NAMES)
                         + ", or your own: module:factory or file.py:factory, optionally with (keyword=value, ...)")
     p.add_argument("--model", action="append", metavar="FILE",
-                   help="estimator model file from `predcomp train` (repeatable, one per kind; "
+                   help="estimator model file from `predcomp train`, or the elm-dynamics.npz "
+                        "`predcomp reproduce` writes for mpc+elm-dynamics (repeatable, one per kind; "
                         "default: the scenario's [estimator] model_file)")
     p.add_argument("--seed", type=int, default=None, help="SUMO seed (default: the scenario's)")
     p.add_argument("--out", required=True, metavar="DIR",

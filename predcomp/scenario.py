@@ -440,12 +440,12 @@ def model_feature_problems(sc: Scenario, models: dict[str, object]) -> list[str]
     """Problems of models given by path (``--model``) against ``[estimator] features``,
     in the words `load_model` uses for ``model_file``.
 
-    ``models`` maps each given path to its loaded `predcomp.learning.estimators.EstimatorModel`.
+    ``models`` maps each given path to its loaded model (a dynamics residual, feature set None, fits any).
     """
     wanted = sc.estimator.features
     return [f"{sc.source}: --model {path}: model was trained on feature set '{m.feature_set}', "
             f"the scenario asks for '{wanted}' ([estimator] features)"
-            for path, m in models.items() if wanted is not None and m.feature_set != wanted]
+            for path, m in models.items() if wanted is not None and m.feature_set not in (None, wanted)]
 
 
 def _check_against_net(sc: Scenario, problems: list[str]) -> None:

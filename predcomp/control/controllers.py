@@ -26,6 +26,7 @@ from predcomp.control.baselines import PurePursuit, Stanley
 from predcomp.control.mpc import MpcConfig, MpcResult, PathTrackingMpc, slip_limits_rad
 from predcomp.control.prediction_model import _exact_step, lateral_prediction_error_m, prediction_error
 from predcomp.errors import UsageError
+from predcomp.learning.dynamics import KIND as DYNAMICS_KIND  # the learned-dynamics model's kind
 from predcomp.road.course import HorizonReference
 from predcomp.tomlcheck import did_you_mean
 from predcomp.vehicle.bicycle import BicycleParams, ModelMismatch, apply_mismatch
@@ -59,7 +60,9 @@ ERROR_REFERENCES = ("model", "qp")
 #: ``mpc+elm-dynamics`` with the mismatched MPC's Euler step plus a learned lateral residual
 #: (`predcomp.control.learned_dynamics`; its model is of kind ``"elm-dynamics"``).
 LTV_STACKS = ("mpc-true", "mpc+elm-dynamics")
-DYNAMICS_KIND = "elm-dynamics"
+#: The stacks that predict with the learned residual: they need a model of kind `DYNAMICS_KIND`
+#: (``--model FILE`` or ``[estimator] model_file``: `predcomp.learning.dynamics.save_dynamics`'s file).
+DYNAMICS_STACKS = ("mpc+elm-dynamics", "mpc+elm-dynamics+prbs")
 #: Data collection: a stack with a PRBS steering dither on its command (`DitherStack`).
 DITHERED = ("mpc+prbs", "mpc+elm-dynamics+prbs")
 CONTROLLERS = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", *COMPENSATED, *LTV_STACKS, *DITHERED)
@@ -597,8 +600,10 @@ def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatc
 
         model = (estimators or {}).get(DYNAMICS_KIND)
         if model is None:
-            raise UsageError(f"controller '{name}' needs a fitted {DYNAMICS_KIND} model "
-                             "(`predcomp.experiments.dynamics.train` fits one)")
+            have = ", ".join(sorted(estimators)) if estimators else "none"
+            raise UsageError(f"controller '{name}' needs a fitted {DYNAMICS_KIND} model: give "
+                             f"--model FILE or [estimator] model_file (`predcomp reproduce` writes "
+                             f"{DYNAMICS_KIND}.npz); models given: {have}")
         params = apply_mismatch(true_model, mismatch)
         return LtvStack(name, LtvMpc(params, config, LearnedLateral(model, config.dt_s,
                                                                     slip_limits_rad(params, config))), error_reference)

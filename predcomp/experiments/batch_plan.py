@@ -182,10 +182,19 @@ def _is_compensated(controller: str) -> bool:
     return controller in compensated if compensated is not None else controller.startswith("mpc+")
 
 
+def _uses_models(controller: str) -> bool:
+    """Whether the stack's runs get the ``--model`` files: the compensated and learned-dynamics stacks."""
+    from predcomp.control.controllers import DYNAMICS_STACKS
+
+    return _is_compensated(controller) or controller in DYNAMICS_STACKS
+
+
 def _model_kind_needed(controller: str) -> str | None:
-    """The estimator kind a compensated stack loads (None: no model, e.g. the oracle)."""
+    """The estimator kind a compensated (or learned-dynamics) stack loads (None: no model, e.g. the oracle)."""
     from predcomp.control import controllers as ctl
 
+    if controller in ctl.DYNAMICS_STACKS:
+        return ctl.DYNAMICS_KIND
     kind = getattr(ctl, "COMPENSATED", {}).get(controller, (None,))[0]
     kind = ctl.MODEL_FILE_KIND.get(kind, (kind,))[0]  # e.g. the residual stack's file is an ELM's
     return None if kind in (None, "oracle") else kind
@@ -290,14 +299,17 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
     if problems:
         raise UsageError("\n".join(problems))
     from predcomp.control.controller_spec import controller_label
+    from predcomp.control.controllers import DYNAMICS_STACKS
 
     controllers = tuple(dict.fromkeys(controller_label(c) for c in controllers))
     for c in controllers:
         kind = _model_kind_needed(c)
         lacking = [sc.name for sc in scenarios if sc.estimator.model_file is None]
         if kind is not None and kind not in kinds and lacking:
+            writer = ("`predcomp reproduce` writes elm-dynamics.npz" if c in DYNAMICS_STACKS
+                      else "`predcomp train` writes one")
             problems.append(f"--controllers: '{c}' needs a trained {kind} model: give --model FILE "
-                            f"(`predcomp train` writes one) or [estimator] model_file in "
+                            f"({writer}) or [estimator] model_file in "
                             f"{', '.join(lacking)}")
     if any(_is_compensated(c) for c in controllers):  # as `run --model` checks them
         from predcomp.scenario import model_feature_problems
@@ -351,7 +363,7 @@ def plan_batch(paths: Sequence[str | Path], controllers: Sequence[str] | None = 
                     for controller in controllers:
                         for seed, rsc, cdata in per_seed:
                             files = _files_of(rsc, hashes)
-                            uses_models = bool(model_files) and _is_compensated(controller)
+                            uses_models = bool(model_files) and _uses_models(controller)
                             if uses_models:
                                 files["models"] = sorted(_sha256_file(Path(m), hashes)
                                                          for m in model_files)

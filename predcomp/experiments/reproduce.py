@@ -7,7 +7,11 @@ the trace's columns (state, reference, true one-step predictive error) and the
 estimator features derived from them (`predcomp.learning.features`); `reproduce` then
 collects the shipped training scenarios (double lane change, constant turn and
 straight at several speeds, never the 75 km/h test runs), compares ELM, BP and
-ridge on both splits (`predcomp.learning.training`), fits the deployed models, measures
+ridge on both splits (`predcomp.learning.training`), fits the deployed models (written
+beside the results: ``elm.npz``, ``bp.npz``, ``linear.npz``, the residual stack's
+``elm-residual.npz``, the invariant ``elm-invariant.npz`` / ``linear-invariant.npz`` and
+the learned-dynamics stack's residual for the default vehicle, ``elm-dynamics.npz``, which
+``predcomp run --controller mpc+elm-dynamics --model elm-dynamics.npz`` takes), measures
 their estimation accuracy on the two 75 km/h test runs (paper Fig. 5), sweeps the
 feedforward gain on a training scenario (never a test run), runs both DLC
 variants with every controller, and writes ``paper_comparison.json``,
@@ -136,7 +140,8 @@ class ReproduceSettings:
 
 
 def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress=None) -> dict:
-    """Run the whole chain and write the reproduction into ``out_dir``.
+    """Run the whole chain and write the reproduction into ``out_dir`` (with every model file
+    it fitted, the default vehicle's learned-dynamics residual as ``elm-dynamics.npz``).
 
     Parameters
     ----------
@@ -152,6 +157,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     dict
         The content of ``paper_comparison.json``.
     """
+    from predcomp.learning.dynamics import save_dynamics
     from predcomp.learning.estimators import save_model
     from predcomp.sim.cosim import run_scenario
 
@@ -224,6 +230,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
                                                                           progress=say)
     save_model(out / f"{residual.KIND}.npz", models[residual.KIND])
     dyn_model = _dynamics(training, s.train.seed, say)
+    save_dynamics(out / f"{DYNAMICS_KIND}.npz", dyn_model)
     closed_models = {**models, DYNAMICS_KIND: dyn_model}  # the estimation rows below are the error estimators'
     inv_settings = dataclasses.replace(s.train, feature_set="invariant")
     inv_models = {k: f.model for k, f in fit_final(train_df, inv_settings, kinds=("elm", "linear")).items()}

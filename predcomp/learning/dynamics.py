@@ -8,19 +8,26 @@ tracking, so the MPC can evaluate and linearise it at every predicted state. Thi
 owns the model (`DynamicsResidual`: prediction, analytic Jacobian
 ``∂y/∂z = βᵀ diag(σ'(Wz + b)) W`` through both standardisations, and the ridge posterior
 variance ``σ_n² (1 + hᵀ (HᵀH + I/C)⁻¹ h)``) and its fit (`fit_dynamics_residual`: hidden
-size and C chosen on folds grouped by source run, DAgger copies of a run in its fold).
-The targets are computed by the controller layer (`predcomp.control.learned_dynamics`),
-which knows F_d.
+size and C chosen on folds grouped by source run, DAgger copies of a run in its fold),
+and its model file (`save_dynamics`, `load_dynamics`: one ``.npz`` of the arrays plus a JSON
+header, which `predcomp.learning.estimators.load_model` also reads, so ``--model FILE`` and
+``[estimator] model_file`` take it). The targets are computed by the controller layer
+(`predcomp.control.learned_dynamics`), which knows F_d.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import math
 import re
+import zipfile
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from predcomp import __version__
 from predcomp.errors import UsageError
 from predcomp.learning.elm import Standardiser, hidden_output, ridge_path
 
@@ -38,6 +45,14 @@ LEVERAGE_QUANTILE = 0.99
 
 #: Sign of each input under a left-right mirror of the car's motion (speed kept).
 MIRROR = np.array([1.0, -1.0, -1.0, -1.0])
+
+#: The estimator kind the residual serves (`predcomp.control.controllers.DYNAMICS_KIND`): its key
+#: in a stack's estimators and the stem of the file `predcomp reproduce` writes.
+KIND = "elm-dynamics"
+DYNAMICS_FORMAT = "predcomp-dynamics-residual"
+DYNAMICS_FORMAT_VERSION = 1
+#: The model file's arrays besides the standardisers' (``inputs_mean`` ... ``outputs_scale``).
+_ARRAYS = ("weights", "biases", "beta", "cov", "noise_var", "nominal_ms", "residual_ms")
 
 _DAGGER = re.compile(r"@dagger\d+$")
 
@@ -96,6 +111,21 @@ class DynamicsResidual:
     gain: float = 1.0
     gate_onset: float | None = None
     meta: dict = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        """`KIND`: the key the residual goes under in a stack's estimators (as a model file's kind)."""
+        return KIND
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """`INPUTS`, the residual's inputs."""
+        return INPUTS
+
+    @property
+    def feature_set(self) -> None:
+        """None: the residual has no error-feature set, so ``[estimator] features`` does not apply to it."""
+        return None
 
     def hidden(self, x: np.ndarray) -> np.ndarray:
         """Hidden layer output h for SI inputs x (n, 4) or (4,)."""
@@ -206,3 +236,123 @@ def fit_dynamics_residual(x: np.ndarray, y: np.ndarray, runs, *, seed: int = 0,
     logger.info("dynamics residual: L = %d, C = %g, held-out R^2 %s on %d rows / %d runs", n_hidden, c,
                 np.round(1.0 - np.asarray(best), 3).tolist(), len(z), ids.size)
     return model
+
+
+def _json_safe(value):
+    """``value`` with numpy scalars / arrays as Python numbers / lists and tuples as lists (for JSON)."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def save_dynamics(path: str | Path, model: DynamicsResidual) -> Path:
+    """Write the residual to ``path`` (``.npz``) atomically; returns the path written.
+
+    The archive holds the arrays ``inputs_mean``, ``inputs_scale``, ``outputs_mean``,
+    ``outputs_scale``, ``weights``, ``biases``, ``beta``, ``cov``, ``noise_var``,
+    ``nominal_ms``, ``residual_ms`` and ``header``: a JSON string with ``format``
+    (`DYNAMICS_FORMAT`), ``format_version``, ``predcomp_version``, ``inputs`` (`INPUTS`),
+    ``targets`` (`TARGETS`), ``gain``, ``gate_onset`` (null: everywhere), ``c``,
+    ``n_hidden``, ``leverage_ref`` and ``meta`` (numpy values as lists). `load_dynamics`
+    reads it back bit-identical.
+    """
+    from predcomp.files import atomic_file
+
+    path = Path(path)
+    arrays = {"inputs_mean": model.inputs.mean, "inputs_scale": model.inputs.scale,
+              "outputs_mean": model.outputs.mean, "outputs_scale": model.outputs.scale,
+              **{name: getattr(model, name) for name in _ARRAYS}}
+    header = {"format": DYNAMICS_FORMAT, "format_version": DYNAMICS_FORMAT_VERSION,
+              "predcomp_version": __version__, "inputs": list(INPUTS), "targets": list(TARGETS),
+              "gain": float(model.gain), "gate_onset": None if model.gate_onset is None else float(model.gate_onset),
+              "c": float(model.c), "n_hidden": int(model.n_hidden), "leverage_ref": float(model.leverage_ref),
+              "meta": _json_safe(model.meta)}
+    arrays["header"] = np.array(json.dumps(header, sort_keys=True))
+    if not path.parent.is_dir():
+        raise UsageError(f"{path}: folder {path.parent} does not exist")
+    with atomic_file(path, "wb") as fh:  # the user's umask, not mkstemp's 0600
+        np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()})
+    return path
+
+
+def load_dynamics(path: str | Path) -> DynamicsResidual:
+    """Read a residual written by `save_dynamics` (`predcomp.learning.estimators.load_model`
+    reads it too, beside the error estimators' files).
+
+    Raises
+    ------
+    UsageError
+        Missing / empty / truncated file, not a dynamics model file (an error estimator's
+        included), unknown version, other inputs or targets, or arrays of the wrong shape.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"dynamics model file not found: {path} (`predcomp reproduce` writes {KIND}.npz)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        header = json.loads(str(arrays.pop("header")))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:  # empty, truncated, foreign
+        raise UsageError(f"{path}: not a predcomp dynamics model file ({type(exc).__name__}: {exc})") from None
+    fmt = header.get("format") if isinstance(header, dict) else None
+    if fmt != DYNAMICS_FORMAT:
+        raise UsageError(f"{path}: not a predcomp dynamics model file (format {fmt!r})")
+    return dynamics_from(path, header, arrays)
+
+
+def dynamics_from(path: Path, header: dict, arrays: dict) -> DynamicsResidual:
+    """The `DynamicsResidual` a parsed model file of format `DYNAMICS_FORMAT` describes
+    (`predcomp.learning.estimators.load_model` reads the archive and calls this)."""
+    def problem(what: str) -> UsageError:
+        return UsageError(f"{path}: {what}")
+
+    if header.get("format_version") != DYNAMICS_FORMAT_VERSION:
+        raise problem(f"dynamics model format version {header.get('format_version')} is not supported "
+                      f"(this predcomp reads {DYNAMICS_FORMAT_VERSION}); refit it (`predcomp reproduce`)")
+    for key, names in (("inputs", INPUTS), ("targets", TARGETS)):
+        if header.get(key) != list(names):
+            raise problem(f"dynamics model {key} {header.get(key)} are not this predcomp's "
+                          f"({', '.join(names)}); refit it")
+
+    def number(key: str, *, nullable: bool = False) -> float | None:
+        v = header.get(key)
+        if v is None and nullable:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise problem(f"header {key} must be a finite number{' or null' if nullable else ''}, got {v!r}")
+        return float(v)
+
+    gain, onset, c, leverage_ref = number("gain"), number("gate_onset", nullable=True), number("c"), number("leverage_ref")
+    n_hidden = header.get("n_hidden")
+    if isinstance(n_hidden, bool) or not isinstance(n_hidden, int) or n_hidden < 1:
+        raise problem(f"header n_hidden must be an integer >= 1, got {n_hidden!r}")
+    if c <= 0:
+        raise problem(f"header c must be > 0, got {c!r}")
+    f, t, hid = len(INPUTS), len(TARGETS), n_hidden
+    shapes = {"inputs_mean": (f,), "inputs_scale": (f,), "outputs_mean": (t,), "outputs_scale": (t,),
+              "weights": (hid, f), "biases": (hid,), "beta": (hid, t), "cov": (hid, hid),
+              "noise_var": (t,), "nominal_ms": (t,), "residual_ms": (t,)}
+    missing = [k for k in shapes if k not in arrays]
+    if missing:
+        raise problem(f"dynamics model file lacks the arrays {', '.join(missing)}")
+    for key, shape in shapes.items():
+        a = arrays[key]
+        if a.dtype != np.float64 or a.shape != shape:
+            raise problem(f"array {key} is {a.dtype} {a.shape}, expected float64 {shape} "
+                          f"(n_hidden {n_hidden})")
+        if not np.all(np.isfinite(a)):
+            raise problem(f"array {key} has non-finite values")
+    meta = header.get("meta", {})
+    if not isinstance(meta, dict):
+        raise problem(f"header meta must be a JSON object, got {type(meta).__name__}")
+    return DynamicsResidual(
+        inputs=Standardiser(arrays["inputs_mean"], arrays["inputs_scale"]),
+        outputs=Standardiser(arrays["outputs_mean"], arrays["outputs_scale"]),
+        **{name: arrays[name] for name in _ARRAYS}, leverage_ref=leverage_ref, c=c, n_hidden=n_hidden,
+        gain=gain, gate_onset=onset, meta=meta)

@@ -12,7 +12,8 @@ and the training envelope (per-feature range, for gating), which maps raw featur
 to the raw predictive error; and (4) the self-describing model file (`save_model`,
 `load_model`): one ``.npz`` holding the arrays plus a JSON header (format version,
 kind, feature set and names, target names, seed, training data hash,
-hyper-parameters), which loads back to bit-identical predictions."""
+hyper-parameters), which loads back to bit-identical predictions; `load_model` also reads
+the learned-dynamics residual's file (`predcomp.learning.dynamics.save_dynamics`)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ import numpy as np
 
 from predcomp import __version__
 from predcomp.errors import UsageError
+from predcomp.learning.dynamics import DYNAMICS_FORMAT, DynamicsResidual, dynamics_from
 from predcomp.learning.elm import ElmRegressor, Standardiser, _check_matrix, hidden_output
 from predcomp.learning.features import FEATURE_SETS
 
@@ -265,8 +267,9 @@ def save_model(path: str | Path, model: EstimatorModel) -> Path:
     return path
 
 
-def load_model(path: str | Path, feature_set: str | None = None) -> EstimatorModel:
-    """Read a model file written by `save_model`.
+def load_model(path: str | Path, feature_set: str | None = None) -> EstimatorModel | DynamicsResidual:
+    """Read a model file written by `save_model`, or a learned-dynamics residual's written by
+    `predcomp.learning.dynamics.save_dynamics` (its `DynamicsResidual`, kind ``elm-dynamics``).
 
     Parameters
     ----------
@@ -274,7 +277,9 @@ def load_model(path: str | Path, feature_set: str | None = None) -> EstimatorMod
         The ``.npz`` file.
     feature_set
         If given, the feature set the caller will feed (e.g. the scenario's
-        ``[estimator] features``); a model trained on another set is refused.
+        ``[estimator] features``); a model trained on another set is refused. A dynamics
+        residual has no error-feature set (its inputs are fixed, checked against the file's
+        header), so this does not apply to it.
 
     Raises
     ------
@@ -291,6 +296,8 @@ def load_model(path: str | Path, feature_set: str | None = None) -> EstimatorMod
         header = json.loads(str(arrays.pop("header")))
         if not isinstance(header, dict):
             raise ValueError("its header is not a JSON object")
+        if header.get("format") == DYNAMICS_FORMAT:
+            return dynamics_from(path, header, arrays)
         return _model_from(path, header, arrays, feature_set)
     except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError,
             zipfile.BadZipFile) as exc:  # empty, truncated or foreign files, missing fields
@@ -335,15 +342,16 @@ def timed(fn, *args, **kwargs):
     return out, time.perf_counter() - t0
 
 
-def load_estimators(paths) -> dict[str, EstimatorModel]:
-    """Model files by the kind they serve (``--model FILE``, repeatable; `role_of`): one per kind.
+def load_estimators(paths) -> dict[str, EstimatorModel | DynamicsResidual]:
+    """Model files by the kind they serve (``--model FILE``, repeatable; `role_of`): one per kind
+    (a dynamics residual's file under ``elm-dynamics``).
 
     Raises
     ------
     UsageError
         For unreadable files or two models of the same kind.
     """
-    models: dict[str, EstimatorModel] = {}
+    models: dict[str, EstimatorModel | DynamicsResidual] = {}
     for path in paths or ():
         model = load_model(path)
         kind = role_of(model)
@@ -353,7 +361,8 @@ def load_estimators(paths) -> dict[str, EstimatorModel]:
     return models
 
 
-def role_of(model: EstimatorModel) -> str:
+def role_of(model: EstimatorModel | DynamicsResidual) -> str:
     """The estimator kind a model serves: its ``meta["role"]`` when its training gave it one
-    (the residual stack's ELM: ``"elm-residual"``), else its own kind."""
+    (the residual stack's ELM: ``"elm-residual"``), else its own kind (a dynamics residual's:
+    ``"elm-dynamics"``)."""
     return str(model.meta.get("role", model.kind))

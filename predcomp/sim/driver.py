@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from predcomp.control.controller_spec import build_stack, is_import_spec
-from predcomp.control.controllers import COMPENSATED, Controller, StepContext, make_controller
+from predcomp.control.controllers import COMPENSATED, DYNAMICS_STACKS, Controller, StepContext, make_controller
 from predcomp.control.external import ControllerSetup, ExternalStack, as_estimators
 from predcomp.control.mpc import MpcConfig
 from predcomp.control.prediction_model import lateral_prediction_error_m, prediction_error
@@ -495,11 +495,12 @@ def make_controller_stack(scenario: Scenario, controller: Any,
         setup = ControllerSetup(plant_model=plant_model, mpc_model=apply_mismatch(plant_model, scenario.mismatch),
                                 mpc=scenario.mpc, scenario_name=scenario.name)
         return build_stack(controller, setup), scenario.mpc, record
-    if estimators is None and controller in COMPENSATED and scenario.estimator.model_file:
+    if (estimators is None and (controller in COMPENSATED or controller in DYNAMICS_STACKS)
+            and scenario.estimator.model_file):
         from predcomp.learning.estimators import load_model
 
         model = load_model(scenario.estimator.model_file, scenario.estimator.features)
-        estimators = {model.kind: model}
+        estimators = {model.kind: model}  # a dynamics residual's kind: DYNAMICS_KIND
     mpc_config, compensator, record = resolve_settings(
         scenario.settings, controller, scenario.mpc, scenario.compensator, scenario.explicit)
     stack = make_controller(controller, bicycle_params(vehicle), scenario.mismatch, mpc_config,
