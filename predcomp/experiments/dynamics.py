@@ -39,7 +39,7 @@ import pandas as pd
 from predcomp.control.controllers import DYNAMICS_KIND
 from predcomp.control.learned_dynamics import residual_targets
 from predcomp.learning.dynamics import INPUTS, TARGETS, DynamicsResidual, fit_dynamics_residual
-from predcomp.experiments.tuning import with_mpc
+from predcomp.experiments.runs import with_mpc
 from predcomp.scenario import Scenario
 from predcomp.vehicle.bicycle import apply_mismatch
 from predcomp.vehicle.vehicles import bicycle_params

@@ -9,6 +9,7 @@ steering and lateral acceleration, stability). `reproduce`, `regime`, `robust` a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
@@ -27,6 +28,16 @@ logger = logging.getLogger(__name__)
 
 # Lateral error over the last second beyond which a run counts as unstable, m.
 UNSTABLE_TAIL_M = 0.5
+
+
+def with_mpc(sc: Scenario, overrides: dict) -> Scenario:
+    """``sc`` with its MPC settings replaced (the control horizon kept within the horizon)."""
+    if not overrides:
+        return sc
+    cfg = dataclasses.replace(sc.mpc, **overrides)
+    if cfg.control_horizon_steps > cfg.horizon_steps:
+        cfg = dataclasses.replace(cfg, control_horizon_steps=cfg.horizon_steps)
+    return dataclasses.replace(sc, mpc=cfg)
 
 
 def collect(scenarios: list[Scenario], controller: str = "mpc", seed: int | None = None,

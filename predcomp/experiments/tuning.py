@@ -28,6 +28,7 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
+from predcomp.experiments.runs import with_mpc
 from predcomp.scenario import Scenario
 
 #: The weights searched: steering-rate weight (1/rad^2 per step), horizon and control horizon
@@ -45,16 +46,6 @@ KP_SCALES = (0.125, 0.25, 0.5, 1.0, 2.0)
 INJECTION_GAINS = (0.25, 0.5, 0.75, 1.0)
 #: Slip gate onsets searched, in units of the envelope's slip limit (`predcomp.control.compensator`).
 GATE_ONSETS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
-
-
-def with_mpc(sc: Scenario, overrides: dict) -> Scenario:
-    """``sc`` with its MPC settings replaced (the control horizon kept within the horizon)."""
-    if not overrides:
-        return sc
-    cfg = dataclasses.replace(sc.mpc, **overrides)
-    if cfg.control_horizon_steps > cfg.horizon_steps:
-        cfg = dataclasses.replace(cfg, control_horizon_steps=cfg.horizon_steps)
-    return dataclasses.replace(sc, mpc=cfg)
 
 
 def tune(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | None = None,
