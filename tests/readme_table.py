@@ -50,10 +50,13 @@ def mpc_settings() -> dict[str, dict[str, float]]:
         raise ValueError("README lacks the MPC settings line of the robust table")
     c = re.search(r"Compensation \(selected on the training DLCs with the true error\): (.*?)\.\n", text)
 
+    d = re.search(r"`mpc\+elm-dynamics` and its ceiling `mpc-true` (.*?): a ceiling", text)
+
     def parse(part: str) -> dict[str, float]:
         pairs = [p.split(" = ") for p in part.split(", ") if " = " in p]
         return {k: (int(float(v)) if k.endswith("_steps") else float(v)) for k, v in pairs}
     return {"mpc": parse(m.group(1)), "mpc-ideal": parse(m.group(2)),
+            "mpc+elm-dynamics": parse(d.group(1)) if d else parse(m.group(1)),
             "compensation": parse(c.group(1)) if c else {}}
 
 
@@ -95,7 +98,7 @@ def headline_cells() -> list[Cell]:
 def rerun(cells: list[Cell], workers: int = 2) -> dict[tuple[str, str], float]:
     """The cells' medians from a rerun: the shipped training runs, the table's settings, its
     10 perturbations. Returns {(condition, controller): median} (m for `mpc`, % otherwise)."""
-    from predcomp.experiments import residual
+    from predcomp.experiments import dynamics, residual
     from predcomp.experiments.reproduce import SELECTED
     from predcomp.experiments.runs import collect
     from predcomp.experiments.tuning import with_mpc
@@ -106,6 +109,8 @@ def rerun(cells: list[Cell], workers: int = 2) -> dict[tuple[str, str], float]:
 
     def as_measured(sc, ctrl=None):
         sc = with_mpc(sc, settings["mpc"])
+        if ctrl in (dynamics.STACK, "mpc-true"):  # at the stack's own settings, its ceiling too
+            sc = with_mpc(sc, settings[dynamics.STACK])
         spec = dataclasses.replace(sc.compensator, **{**SELECTED, **settings["compensation"]})
         return dataclasses.replace(sc, compensator=spec)
 
@@ -119,6 +124,10 @@ def rerun(cells: list[Cell], workers: int = 2) -> dict[tuple[str, str], float]:
     tables = {"paper": paper}
     if residual.STACK in controllers:
         tables["residual"] = residual.dagger(training, paper, TrainSettings())[0]
+    if dynamics.STACK in controllers:  # as `predcomp reproduce` trains and selects it
+        family = settings[dynamics.STACK]
+        model, _ = dynamics.train(training, family=family)
+        tables["dynamics"] = dynamics.select_gain(training, model, family=family)[0]
     rows = robust.run_conditions(conditions, {"d_class_sedan": tables}, TrainSettings(),
                                  robust.perturbations(10, 0), workers=workers, controllers=controllers,
                                  adjust=as_measured)

@@ -23,7 +23,8 @@ def _copy(src: Path, dst: Path, duration_s: float) -> None:
 
 
 def test_the_stack_table_says_what_each_stack_needs():
-    assert [model_kind(s) for s in STACKS] == [None, None, "elm", "elm-residual", None, None]
+    assert [model_kind(s) for s in STACKS] == [None, None, "elm", "elm-dynamics", None, None, None]
+    assert model_kind("mpc+elm-residual") == "elm-residual"
     assert model_kind("mpc+oracle") is None
     with pytest.raises(UsageError, match=re.escape("unknown 'mpc+elmm'")):
         check_stacks(["mpc", "mpc+elmm"])
@@ -41,7 +42,7 @@ def test_evaluate_end_to_end(tmp_path, capsys):
     code = main(["evaluate", "--out", str(out), "--scenarios", str(root), "--seeds", "1",
                  "--contexts", "free", "--workers", "1"])
     assert code == 0, capsys.readouterr().err
-    assert (out / "elm.npz").is_file() and (out / "elm-residual.npz").is_file()
+    assert (out / "elm.npz").is_file() and (out / "elm-dynamics.npz").is_file()
     df = pd.read_csv(out / "metrics.csv")
     assert sorted(df["controller"]) == sorted(STACKS)
     assert (df["status"] == "completed").all()
@@ -56,4 +57,4 @@ def test_evaluate_end_to_end(tmp_path, capsys):
         assert m["maneuver_started"] is True and m["maneuver_rms_lat_err_m"] is not None
     report = (out / "report.md").read_text()
     assert "### Verdicts" in report and "Per road type, all contexts pooled" in report
-    assert "`mpc+elm-residual`" in report and "`mpc-ideal`" in report
+    assert "`mpc+elm-dynamics`" in report and "`mpc-true`" in report and "`mpc-ideal`" in report

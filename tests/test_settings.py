@@ -113,6 +113,15 @@ def test_shipped_settings_are_what_the_tuning_record_gives():
     assert chosen["mpc"] == {"r_steer_rate": float(best["r_steer_rate"]), "horizon_steps": int(best["horizon_steps"]),
                              "control_horizon_steps": int(best["control_horizon_steps"])}
     assert set(choose_compensation(tables[1])) == {"kp_scale", "injection_gain", "gate_onset", "injection_gate_onset"}
+    # the learned-dynamics stack's own: its best row with no unstable run and no run worse than
+    # mpc (at gain 1), shared by its ceiling
+    stack = tables[0][(tables[0]["family"] == "mpc+elm-dynamics") & (tables[0]["unstable_runs"] == 0)
+                      & (tables[0]["worse_runs"] == 0)]
+    best = stack.loc[stack["gmean_rms_lat_err_m"].idxmin()]
+    assert chosen["mpc+elm-dynamics"] == chosen["mpc-true"] == {
+        "r_steer_rate": float(best["r_steer_rate"]), "horizon_steps": int(best["horizon_steps"]),
+        "control_horizon_steps": int(best["control_horizon_steps"])}
+    assert (tables[0]["family"] == "mpc+elm-dynamics").sum() > len(stack)  # the rule excluded some
 
 
 def test_explicit_keys_come_from_the_file(tmp_path):
@@ -124,3 +133,24 @@ def test_explicit_keys_come_from_the_file(tmp_path):
     cfg, comp, _ = resolve(sc.settings, "mpc+elm", sc.mpc, sc.compensator, sc.explicit)
     assert cfg.r_steer_rate == 300.0 and comp.kp_scale == 0.5
     assert dataclasses.replace(sc, settings=None).settings is None
+
+
+def test_the_learned_dynamics_stack_without_a_harmless_setting_takes_mpcs():
+    """No setting of the stack's own that leaves every training run no worse than `mpc`: it and
+    its ceiling run at `mpc`'s; one harmless setting: that one, however good the others."""
+    row = {"horizon_steps": 35, "unstable_runs": 0, "mean_rms_lat_err_m": 0.0, "max_rms_lat_err_m": 0.0}
+    mpc = [{**row, "family": "mpc", "r_steer_rate": 800.0, "control_horizon_steps": 10, "gmean_rms_lat_err_m": 0.006}]
+    stack = [{**row, "family": "mpc+elm-dynamics", "r_steer_rate": r, "control_horizon_steps": 35,
+              "gmean_rms_lat_err_m": g, "worse_runs": w} for r, g, w in ((200.0, 0.001, 2), (400.0, 0.002, 1))]
+    chosen = choose_mpc(pd.DataFrame(mpc + stack))
+    assert chosen["mpc+elm-dynamics"] == chosen["mpc-true"] == chosen["mpc"]
+    stack[1]["worse_runs"] = 0
+    chosen = choose_mpc(pd.DataFrame(mpc + stack))
+    assert chosen["mpc+elm-dynamics"] == chosen["mpc-true"] == {"r_steer_rate": 400.0, "horizon_steps": 35,
+                                                                "control_horizon_steps": 35}
+
+
+def test_a_dithered_stack_runs_with_its_stacks_family():
+    shipped = load_settings(DEFAULT_SETTINGS_FILE)
+    assert shipped.family_of("mpc+elm-dynamics+prbs") == shipped.family_of("mpc+elm-dynamics") == "mpc+elm-dynamics"
+    assert shipped.family_of("mpc+prbs") == "mpc" and shipped.family_of("mpc-true") == "mpc-true"

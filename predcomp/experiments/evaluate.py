@@ -14,6 +14,9 @@ uses the settings file in force (the same one the batch then runs with).
   ``elm-bp.npz`` and ``elm-linear.npz`` beside it;
 - ``elm-residual``: the residual stack's ELM trained by DAgger on its own loop
   (`predcomp.experiments.residual`): ``elm-residual.npz``;
+- ``elm-dynamics``: the learned-dynamics stack's residual on dithered runs and one DAgger
+  round, its gain selected on the training runs (`predcomp.experiments.dynamics`):
+  ``elm-dynamics.npz``;
 - ``oracle`` (the true error) needs no model.
 """
 
@@ -31,10 +34,11 @@ from predcomp.scenario import Scenario
 
 logger = logging.getLogger(__name__)
 
-#: The stacks of the default evaluation, in report order: the MPC, its ceiling with the
-#: plant's own model, the paper's feedforward, the best learned stack of the reproduction
-#: (``predcomp reproduce``'s robust table), and the geometric baselines.
-STACKS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-residual", "pure-pursuit", "stanley")
+#: The stacks of the default evaluation, in report order: the MPC and its ceiling with the
+#: plant's own linear model, the paper's feedforward, the best learned stack of the
+#: reproduction (``predcomp reproduce``'s robust table) and its true-model ceiling, and the
+#: geometric baselines.
+STACKS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-dynamics", "mpc-true", "pure-pursuit", "stanley")
 #: Estimator kinds that need no model file.
 NO_MODEL = ("oracle",)
 #: Feature set of the evaluation's feedforward estimators.
@@ -94,18 +98,29 @@ def _train_residual(run: TrainingRun, kind: str) -> Path:
     return run.files[kind]
 
 
+def _train_dynamics(run: TrainingRun, kind: str) -> Path:
+    """The learned-dynamics residual and its gain, on the training runs at the settings in force."""
+    from predcomp.experiments import dynamics
+    from predcomp.learning.dynamics import save_dynamics
+
+    model, _ = dynamics.train(run.training, run.seed, progress=run.progress)
+    model, _ = dynamics.select_gain(run.training, model, progress=run.progress)
+    run.files[kind] = save_dynamics(run.out / f"{kind}.npz", model)
+    return run.files[kind]
+
+
 #: How a model of each estimator kind is trained: kind -> trainer(run, kind) -> model file.
 TRAINERS: dict[str, Callable[[TrainingRun, str], Path]] = {
     "elm": _train_feedforward, "bp": _train_feedforward, "linear": _train_feedforward,
-    "elm-residual": _train_residual,
+    "elm-residual": _train_residual, "elm-dynamics": _train_dynamics,
 }
 
 
 def model_kind(stack: str) -> str | None:
-    """The estimator kind ``stack`` needs a model of (None: none), from the stack table."""
-    from predcomp.control.controllers import COMPENSATED
+    """The estimator kind ``stack`` needs a model of (None: none), from the stack tables."""
+    from predcomp.control.controllers import COMPENSATED, DYNAMICS_KIND, DYNAMICS_STACKS
 
-    kind = COMPENSATED.get(stack, (None,))[0]
+    kind = DYNAMICS_KIND if stack in DYNAMICS_STACKS else COMPENSATED.get(stack, (None,))[0]
     return None if kind in NO_MODEL else kind
 
 
