@@ -24,9 +24,8 @@ SCENARIO = REPO / "scenarios" / "motorway_curve.toml"
 
 def _synthetic(n: int = 300, seed: int = 1):
     rng = np.random.default_rng(seed)
-    x = np.column_stack([rng.uniform(15, 25, n), rng.uniform(-0.5, 0.5, n), rng.uniform(-0.4, 0.4, n),
-                         rng.uniform(-0.05, 0.05, n)])
-    y = np.column_stack([0.02 * np.tanh(3 * x[:, 1]) - 0.3 * x[:, 3], 0.01 * np.sin(4 * x[:, 2])])
+    x = np.column_stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.02, 0.02, n), rng.uniform(-0.05, 0.05, n)])
+    y = np.column_stack([0.02 * np.tanh(50 * x[:, 0]) - 0.3 * x[:, 2], 0.01 * np.sin(80 * x[:, 1])])
     runs = np.array(["a", "b", "c", "a@dagger1"])[np.arange(n) % 4]
     return x, y, runs
 
@@ -60,7 +59,7 @@ def test_the_file_round_trips_bit_exact(model, tmp_path):
     _assert_identical(m, back)
     assert back.gain == 0.75
     assert back.meta == {**model.meta, "note": 0.5, "scores": [1.0, 2.0]}
-    x = np.array([[20.0, 0.1, -0.05, 0.01], [18.0, -0.3, 0.2, -0.02]])
+    x = np.array([[0.005, -0.0025, 0.01], [-0.015, 0.01, -0.02]])
     assert back.predict(x).tobytes() == m.predict(x).tobytes()
     assert back.jacobian(x[0]).tobytes() == m.jacobian(x[0]).tobytes()
     header = json.loads(str(np.load(path, allow_pickle=False)["header"]))
@@ -122,7 +121,7 @@ def _bad_files(good: Path, tmp: Path) -> dict[str, tuple[Path, str]]:
                          "inputs"),
         "wrong targets": (_rewrite(good, tmp / "targets.npz", header={"targets": ["a"]}), "targets"),
         "missing array": (_rewrite(good, tmp / "noarray.npz", drop=("beta",)), "beta"),
-        "wrong shape": (_rewrite(good, tmp / "shape.npz", replace={"weights": np.zeros((l, 3))}), "weights"),
+        "wrong shape": (_rewrite(good, tmp / "shape.npz", replace={"weights": np.zeros((l, len(INPUTS) + 1))}), "weights"),
         "n_hidden off": (_rewrite(good, tmp / "nhidden.npz", header={"n_hidden": l + 1}), "n_hidden"),
         "integer array": (_rewrite(good, tmp / "int.npz", replace={"biases": np.zeros(l, dtype=int)}), "biases"),
         "non-finite": (_rewrite(good, tmp / "nan.npz", replace={"noise_var": np.array([np.nan, 1.0])}), "noise_var"),

@@ -28,9 +28,8 @@ MODEL = apply_mismatch(bicycle_params(SEDAN), ModelMismatch(cg_shift_m=0.25, cor
 
 def _synthetic(n: int = 600, seed: int = 1):
     rng = np.random.default_rng(seed)
-    x = np.column_stack([rng.uniform(15, 25, n), rng.uniform(-0.5, 0.5, n), rng.uniform(-0.4, 0.4, n),
-                         rng.uniform(-0.05, 0.05, n)])
-    y = np.column_stack([0.02 * np.tanh(3 * x[:, 1]) - 0.3 * x[:, 3], 0.01 * np.sin(4 * x[:, 2]) + 20.0 * x[:, 3] ** 3])
+    x = np.column_stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.02, 0.02, n), rng.uniform(-0.05, 0.05, n)])
+    y = np.column_stack([0.02 * np.tanh(50 * x[:, 0]) - 0.3 * x[:, 2], 0.01 * np.sin(80 * x[:, 1]) + 20.0 * x[:, 2] ** 3])
     runs = np.array(["a", "b", "c", "d", "a@dagger1", "b@dagger1"])[np.arange(n) % 6]
     return x, y, runs
 
@@ -43,7 +42,7 @@ def fitted():
 
 def test_the_residual_is_odd_in_the_lateral_states(fitted):
     model = fitted[0]
-    x = np.array([[18.0, 0.2, -0.1, 0.02], [22.0, 0.0, 0.0, 0.0]])
+    x = np.array([[0.01, -0.005, 0.02], [0.0, 0.0, 0.0]])
     assert model.predict(x * MIRROR) == pytest.approx(-model.predict(x), abs=1e-15)
     assert model.predict(x[1]) == pytest.approx(np.zeros(2), abs=1e-15)  # exactly zero driving straight
 
@@ -67,19 +66,20 @@ def test_the_fit_learns_a_smooth_residual(fitted):
 
 def test_jacobian_matches_finite_differences_and_the_compiled_kernel(fitted):
     model = fitted[0]
-    x0 = np.array([20.0, 0.1, -0.05, 0.01])
+    x0 = np.array([0.005, -0.0025, 0.01])
     jac = model.jacobian(x0)
-    for i in range(4):
-        h = np.zeros(4)
-        h[i] = 1e-6 * max(1.0, abs(x0[i]))
+    for i in range(3):
+        h = np.zeros(3)
+        h[i] = 1e-7
         fd = (model.predict(x0 + h) - model.predict(x0 - h)) / (2 * h[i])
         assert jac[:, i] == pytest.approx(fd, rel=1e-5, abs=1e-8)
-    res, jk = np.empty(2), np.empty((2, 4))
+    res, jk = np.empty(2), np.empty((2, 3))
     lev = _elm(model.weights, model.biases, model.beta, model.inputs.mean, model.inputs.scale, model.outputs.mean,
                model.outputs.scale, np.linalg.cholesky(model.cov).T, x0, res, jk)
     assert res == pytest.approx(model.predict(x0), rel=1e-10, abs=1e-12)
     assert jk == pytest.approx(jac, rel=1e-10, abs=1e-12)
-    assert lev == pytest.approx(float(model.leverage(x0)[0]), rel=1e-5)  # through the factor of the inverse
+    # through the Cholesky factor of the inverse of a Gram matrix with C = 1e4: 2.1e-5 apart here
+    assert lev == pytest.approx(float(model.leverage(x0)[0]), rel=5e-5)
 
 
 def test_variance_is_the_ridge_posterior(fitted):
@@ -88,7 +88,7 @@ def test_variance_is_the_ridge_posterior(fitted):
     h = hidden_output(model.inputs.transform(both), model.weights, model.biases)
     gram = h.T @ h + np.eye(model.n_hidden) / model.c
     assert model.cov @ gram == pytest.approx(np.eye(model.n_hidden), abs=1e-6)
-    far = np.array([[20.0, 3.0, 3.0, 0.4]])  # far outside the data: the posterior widens
+    far = np.array([[0.3, 0.2, 0.4]])  # far outside the data: the posterior widens
     v_in, v_far = model.variance(x[:1]), model.variance(far)
     assert v_in[0] == pytest.approx(model.noise_var * model.outputs.scale ** 2 * (1 + model.leverage(x[:1])[0]))
     assert np.all(v_far > 2 * v_in) and model.weight(far)[0] < 0.5 and model.weight(x[:1])[0] == 1.0
@@ -105,7 +105,7 @@ def test_targets_of_a_trace_of_the_nominal_model_are_zero():
         vy, r = _nominal_lateral_next(pv, True, 20.0, 20.0, vy, r, d, u, CFG.dt_s)
         d += CFG.dt_s * (u - d) / MODEL.steer_lag_s
     t = residual_targets(pd.DataFrame(rows), MODEL, CFG)
-    assert len(t) == 39 and list(t.columns[1:5]) == list(INPUTS)
+    assert len(t) == 39 and list(t.columns[1:4]) == list(INPUTS)
     assert np.abs(t[["res_vy_mps", "res_yaw_rate_radps"]].to_numpy()).max() < 1e-12
     assert np.abs(t["steer_actual_rad"]).max() > 0.01  # the trace did steer
 
@@ -146,13 +146,14 @@ def test_gain_zero_is_the_nominal_model(fitted):
 def test_trust_rises_where_the_residual_helps_and_fades_where_it_does_not(fitted):
     model = fitted[0]
     pv = _plan(model, np.zeros(_NZ), np.zeros(1))[4]
-    x = np.array([20.0, 0.2, 0.1, 0.02])
+    x = np.array([20.0, 0.2, 0.1, 0.02])  # vx, vy, r, δ
+    inputs = np.array([x[1] / x[0], x[2] / x[0], x[3]])  # the residual's: vy / vx, r / vx, δ
 
     def feed(lat, truth_has_residual: bool, steps: int = 100) -> float:
         for _ in range(steps):
             lat.remember(*x, 0.02, 20.0)
             vy, r = _nominal_lateral_next(pv, True, 20.0, 20.0, x[1], x[2], x[3], 0.02, CFG.dt_s)
-            res = model.predict(x) if truth_has_residual else np.zeros(2)
+            res = model.predict(inputs) if truth_has_residual else np.zeros(2)
             lat.observe(pv, True, 20.0, CFG.dt_s, 20.0, vy + res[0], r + res[1], x[3])
         return lat.trust
 

@@ -42,52 +42,57 @@ def _nominal_lateral_next(pv, lag, vx, vxt, vy, r, delta, u, dt):
 
 
 @numba.njit(cache=True)
+def _inputs(vxt, vy, r, delta, x):
+    """The residual's inputs (`predcomp.learning.dynamics.INPUTS`) into x: vy / vx, r / vx, δ."""
+    x[0] = vy / vxt
+    x[1] = r / vxt
+    x[2] = delta
+
+
+@numba.njit(cache=True)
 def _elm(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac):
-    """The odd residual ``(f(x) - f(Sx)) / 2`` (`predcomp.learning.dynamics.DynamicsResidual.predict`)
-    into res, its Jacobian into jac (2, 4); returns the larger leverage of x and Sx (``cov``: the
+    """The odd residual ``(f(x) - f(-x)) / 2`` (`predcomp.learning.dynamics.DynamicsResidual.predict`)
+    into res, its Jacobian into jac (2, 3); returns the larger leverage of x and -x (``cov``: the
     upper Cholesky factor of the posterior covariance; an empty one skips the leverage, 0)."""
-    xm = np.empty(4)
-    xm[0] = x[0]
-    for i in range(1, 4):
-        xm[i] = -x[i]
+    nin = x.shape[0]
+    xm = -x
     r2 = np.empty(2)
-    j2 = np.empty((2, 4))
+    j2 = np.empty((2, nin))
     lev = _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac)
     lev_m = _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, xm, r2, j2)
     for o in range(2):
         res[o] = 0.5 * (res[o] - r2[o])
-        jac[o, 0] = 0.5 * (jac[o, 0] - j2[o, 0])
-        for i in range(1, 4):
+        for i in range(nin):
             jac[o, i] = 0.5 * (jac[o, i] + j2[o, i])
     return max(lev, lev_m)
 
 
 @numba.njit(cache=True)
 def _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jac):
-    """f(x) (SI) of the ELM into res, ∂f/∂x into jac (2, 4); returns the leverage hᵀ (UᵀU) h (``cov`` = U)."""
-    nh = W.shape[0]
+    """f(x) (SI) of the ELM into res, ∂f/∂x into jac (2, n); returns the leverage hᵀ (UᵀU) h (``cov`` = U)."""
+    nh, nin = W.shape
     h = np.empty(nh)
-    s = np.empty(4)
-    for i in range(4):
+    s = np.empty(nin)
+    for i in range(nin):
         s[i] = (x[i] - in_mean[i]) / in_scale[i]
     for o in range(2):
         res[o] = 0.0
-        for i in range(4):
+        for i in range(nin):
             jac[o, i] = 0.0
     for j in range(nh):
         a = bias[j]
-        for i in range(4):
+        for i in range(nin):
             a += W[j, i] * s[i]
         hj = 0.5 * (1.0 + math.tanh(0.5 * a))  # the logistic function, as `elm.hidden_output`
         h[j] = hj
         d = hj * (1.0 - hj)
         for o in range(2):
             res[o] += beta[j, o] * hj
-            for i in range(4):
+            for i in range(nin):
                 jac[o, i] += beta[j, o] * d * W[j, i]
     for o in range(2):
         res[o] = out_mean[o] + out_scale[o] * res[o]
-        for i in range(4):
+        for i in range(nin):
             jac[o, i] *= out_scale[o] / in_scale[i]
     lev = 0.0  # hᵀ cov h = |Uh|² with cov = UᵀU, U upper triangular (``cov`` holds U): half the products
     for j in range(cov.shape[0]):
@@ -104,8 +109,8 @@ def _plan_learned(pv, lag, vx, vxt, yaw0, z0, ubar, kappa, dt, W, bias, beta, in
     """`predcomp.control.ltv_mpc._plan_true` with F_d + w_k r in place of the true lateral rows."""
     n = ubar.shape[0]
     res = np.empty(2)
-    jr = np.empty((2, 4))
-    x = np.empty(4)
+    jr = np.empty((2, 3))
+    x = np.empty(3)
     jac = np.empty(_NZ)
     for a in range(_NZ):
         zbar[0, a] = z0[a]
@@ -114,7 +119,7 @@ def _plan_learned(pv, lag, vx, vxt, yaw0, z0, ubar, kappa, dt, W, bias, beta, in
         u = ubar[k]
         _nominal_step(pv, lag, vx, vxt, yaw0, z, kappa[k], dt, Ad[k], Bd[k], hz[k])
         delta = z[_D] if lag else u
-        x[0], x[1], x[2], x[3] = vx, z[_VY], z[_R], delta
+        _inputs(vxt, z[_VY], z[_R], delta, x)
         lev = _elm(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res, jr)
         w = weight * min(1.0, lev_ref / max(lev, 1e-300))
         w_out[k] = w
@@ -125,13 +130,13 @@ def _plan_learned(pv, lag, vx, vxt, yaw0, z0, ubar, kappa, dt, W, bias, beta, in
                 for j in range(_NZ):
                     jac[j] = Ad[k, row, j]
                     nxt += Ad[k, row, j] * z[j]
-                jac[_VY] += w * jr[o, 1]
-                jac[_R] += w * jr[o, 2]
+                jac[_VY] += w * jr[o, 0] / vxt  # through the inputs vy / vx, r / vx, δ
+                jac[_R] += w * jr[o, 1] / vxt
                 ju = Bd[k, row]
                 if lag:
-                    jac[_D] += w * jr[o, 3]
+                    jac[_D] += w * jr[o, 2]
                 else:
-                    ju += w * jr[o, 3]
+                    ju += w * jr[o, 2]
                 _set_row(Ad[k], Bd[k], hz[k], z, u, row, nxt + w * res[o], jac, ju)
         for a in range(_NZ):
             acc = hz[k, a] + Bd[k, a] * u
@@ -160,7 +165,7 @@ class LearnedLateral:
         self._alpha = min(1.0, dt_s / TRUST_TAU_S)
         self._norm = 1.0 / m.outputs.scale ** 2
         self._no_cov = np.zeros((0, 0))  # `_elm` without the leverage
-        self._jac = np.empty((2, 4))
+        self._jac = np.empty((2, 3))
         self.w_horizon = np.zeros(0)
         self.reset()
 
@@ -196,7 +201,9 @@ class LearnedLateral:
             nvy, nr = _nominal_lateral_next(pv, lag, vx0, vxt0, vy0, r0, d0, u0, dt_s)
             e0 = np.array([vy - nvy, r - nr])
             res = np.empty(2)
-            _elm(*self._arrays[:7], self._no_cov, np.array([vx0, vy0, r0, d0 if lag else u0]), res, self._jac)
+            x = np.empty(3)
+            _inputs(vxt0, vy0, r0, d0 if lag else u0, x)
+            _elm(*self._arrays[:7], self._no_cov, x, res, self._jac)
             e1 = e0 - res
             a = self._alpha
             self._e0 += a * (float(np.sum(e0 * e0 * self._norm)) - self._e0)
@@ -234,8 +241,9 @@ def residual_targets(table: pd.DataFrame, params: BicycleParams, config: MpcConf
             nxt = v[k + 1]
             if not (np.all(np.isfinite(v[k])) and np.all(np.isfinite(nxt))):
                 continue
-            nvy, nr = _nominal_lateral_next(pv, lag, vx, max(abs(vx), floor), vy, r, d, u, config.dt_s)
-            out.append((str(run), vx, vy, r, d if lag else u, nxt[1] - nvy, nxt[2] - nr))
+            vxt = max(abs(vx), floor)
+            nvy, nr = _nominal_lateral_next(pv, lag, vx, vxt, vy, r, d, u, config.dt_s)
+            out.append((str(run), vy / vxt, r / vxt, d if lag else u, nxt[1] - nvy, nxt[2] - nr))
     cols = ["run", *INPUTS, "res_vy_mps", "res_yaw_rate_radps"]
     df = pd.DataFrame(out, columns=cols)
     df["source"] = df["run"].map(source_run)

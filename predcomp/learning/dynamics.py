@@ -2,8 +2,8 @@
 
 The residual ``r(x, u) = x_next - F_d(x, u)`` of the lateral-velocity and yaw-rate rows of the
 MPC's own discrete step F_d (DESIGN.md §10: learnt against the QP's discretisation, so
-``F_d + r`` is what the QP predicts), as a function of `INPUTS` only (speed, lateral
-velocity, yaw rate, road-wheel angle): nothing positional, nothing of the controller's own
+``F_d + r`` is what the QP predicts), as a function of `INPUTS` only (lateral velocity and
+yaw rate over the speed, road-wheel angle): nothing positional, nothing of the controller's own
 tracking, so the MPC can evaluate and linearise it at every predicted state. This module
 owns the model (`DynamicsResidual`: prediction, analytic Jacobian
 ``∂y/∂z = βᵀ diag(σ'(Wz + b)) W`` through both standardisations, and the ridge posterior
@@ -33,8 +33,15 @@ from predcomp.learning.elm import Standardiser, hidden_output, ridge_path
 
 logger = logging.getLogger(__name__)
 
-#: What the residual sees: all of it is a state (or input) of the MPC's prediction.
-INPUTS = ("vx_mps", "vy_mps", "yaw_rate_radps", "steer_actual_rad")
+#: What the residual sees: the single-track's slip coordinates, lateral velocity and yaw rate
+#: over the (floored) speed and the road-wheel angle, all of them states (or inputs) of the
+#: MPC's prediction. A single-track's slip angles are linear in them (whatever its CG
+#: position), and tyre forces are functions of slip, not of speed: the residual of a model
+#: with wrong stiffness or axle positions is a function of these alone, so it carries to
+#: speeds no training run drove (the speed itself as an input did not: 30 m/s on the
+#: motorway curve, against training runs up to 25 m/s: `mpc` 2.7 mm RMS, with the speed 4.7 mm, with
+#: these 2.8 mm).
+INPUTS = ("vy_over_vx", "yaw_rate_over_vx_1pm", "steer_actual_rad")
 #: The residual's rows: lateral velocity (m/s per step) and yaw rate (rad/s per step).
 TARGETS = ("res_vy_mps", "res_yaw_rate_radps")
 HIDDEN_GRID = (20, 40, 80)
@@ -43,8 +50,8 @@ FOLDS = 5
 #: Leverage hᵀ(HᵀH + I/C)⁻¹h up to which the residual acts in full: this quantile of the training rows'.
 LEVERAGE_QUANTILE = 0.99
 
-#: Sign of each input under a left-right mirror of the car's motion (speed kept).
-MIRROR = np.array([1.0, -1.0, -1.0, -1.0])
+#: Sign of each input under a left-right mirror of the car's motion.
+MIRROR = np.array([-1.0, -1.0, -1.0])
 
 #: The estimator kind the residual serves (`predcomp.control.controllers.DYNAMICS_KIND`): its key
 #: in a stack's estimators and the stem of the file `predcomp reproduce` writes.
@@ -71,7 +78,7 @@ class DynamicsResidual:
     inputs, outputs
         Standardisers of `INPUTS` and `TARGETS`.
     weights, biases, beta
-        Hidden layer (L, 4), (L,) and output weights (L, 2), standardised units.
+        Hidden layer (L, 3), (L,) and output weights (L, 2), standardised units.
     cov
         ``(HᵀH + I/C)⁻¹`` (L, L) of the final fit (the ridge posterior's shape).
     noise_var
@@ -122,7 +129,7 @@ class DynamicsResidual:
         return None
 
     def hidden(self, x: np.ndarray) -> np.ndarray:
-        """Hidden layer output h for SI inputs x (n, 4) or (4,)."""
+        """Hidden layer output h for SI inputs x (n, 3) or (3,)."""
         return hidden_output(self.inputs.transform(x), self.weights, self.biases)
 
     def _raw(self, x: np.ndarray) -> np.ndarray:
@@ -130,7 +137,7 @@ class DynamicsResidual:
 
     def _raw_jacobian(self, x: np.ndarray) -> np.ndarray:
         h = self.hidden(np.asarray(x, dtype=float))
-        inner = (self.beta * (h * (1.0 - h))[:, None]).T @ self.weights  # (2, 4), standardised
+        inner = (self.beta * (h * (1.0 - h))[:, None]).T @ self.weights  # (2, 3), standardised
         return self.outputs.scale[:, None] * inner / self.inputs.scale[None, :]
 
     def predict(self, x: np.ndarray) -> np.ndarray:
@@ -141,7 +148,7 @@ class DynamicsResidual:
         return 0.5 * (self._raw(x) - self._raw(x * MIRROR))
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """∂r/∂x (2, 4) in SI at one input x (4,): ``βᵀ diag(h(1 - h)) W`` through the standardisations,
+        """∂r/∂x (2, 3) in SI at one input x (3,): ``βᵀ diag(h(1 - h)) W`` through the standardisations,
         at x and at its mirror (`predict`)."""
         x = np.asarray(x, dtype=float)
         return 0.5 * (self._raw_jacobian(x) - self._raw_jacobian(x * MIRROR) * MIRROR[None, :])
@@ -182,7 +189,7 @@ def fit_dynamics_residual(x: np.ndarray, y: np.ndarray, runs, *, seed: int = 0,
     Parameters
     ----------
     x
-        `INPUTS` per row, SI (n, 4).
+        `INPUTS` per row, SI (n, 3).
     y
         `TARGETS` per row: x_next - F_d(x, u) of the vy (m/s) and r (rad/s) rows, (n, 2).
     runs
