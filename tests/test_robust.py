@@ -96,3 +96,31 @@ def test_targets_read_the_medians_and_the_10th_percentile():
     assert t["reached"] and t["stack"] == "mpc+elm" and t["rms_median_pct"] == pytest.approx(60.0)
     bad = robust.summarise(_rows([0.10] * 10, [0.04] * 8 + [0.11] * 2))  # p10 run worse than the MPC
     assert not robust.targets(bad, conds)["half_dlc_median_rms_and_max_minus_40pct_p10_beats_mpc"]["reached"]
+
+
+def test_dynamics_targets_read_the_10th_percentile_and_the_gap_to_the_ceiling():
+    conds = tuple(c for c in robust.default_conditions() if c.name in ("half_dlc_75kmh", "half_dlc_60kmh"))
+
+    def rows(cond, mpc, stack, ceiling):
+        out = []
+        for i in range(10):
+            for ctrl, v in (("mpc", mpc), ("mpc+elm-dynamics", stack[i]), ("mpc-true", ceiling)):
+                out.append({"condition": cond, "run": i, "controller": ctrl, "rms_lat_err_m": v,
+                            "max_abs_lat_err_m": 2 * v, "lat_err_x80_m": 0.1 * v, "peak_steer_rad": 0.1,
+                            "peak_lat_accel_g": 0.6, "stable": True})
+        return out
+
+    # half DLC: -50 %, every run; band: the stack closes 0.5 of a 0.02 m gap, then one run 3 % worse
+    band = [0.09] * 10
+    s = robust.summarise(pd.DataFrame(rows("half_dlc_75kmh", 0.10, [0.05] * 10, 0.04)
+                                      + rows("half_dlc_60kmh", 0.10, band, 0.08)))
+    t = robust.dynamics_targets(s, conds)
+    assert t["half_dlc_rms_and_max_40pct"]["reached"]
+    assert t["no_harm_p10_minus_2pct"]["reached"]
+    assert t["gap_closed_0.6_band_and_vehicle"]["gap_closed"]["half_dlc_60kmh"] == pytest.approx(0.5)
+    assert not t["gap_closed_0.6_band_and_vehicle"]["reached"]
+    s = robust.summarise(pd.DataFrame(rows("half_dlc_75kmh", 0.10, [0.05] * 10, 0.04)
+                                      + rows("half_dlc_60kmh", 0.10, [0.103, 0.103] + [0.085] * 8, 0.08)))
+    t = robust.dynamics_targets(s, conds)
+    assert not t["no_harm_p10_minus_2pct"]["reached"]
+    assert t["no_harm_p10_minus_2pct"]["rms_p10_pct"]["half_dlc_60kmh"] == pytest.approx(-3.0)

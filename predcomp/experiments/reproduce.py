@@ -375,6 +375,7 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
     if not robust_rows.empty:
         result["robust"] = robust.summarise(robust_rows)
         result["robust_targets"] = robust.targets(result["robust"], conditions)
+        result["learned_dynamics_targets"] = robust.dynamics_targets(result["robust"], conditions)
         result["robust_perturbations"] = {"runs": s.robust_runs, "speed_spread_pct": 100 * robust.SPEED_SPREAD,
                                           "start_spread_m": robust.START_SPREAD_M,
                                           "estimator_seeds": "seed x 1000 + run index"}

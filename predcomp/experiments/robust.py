@@ -309,7 +309,7 @@ def gap_table(robust: dict, conditions: tuple[Condition, ...],
 
 
 def targets(robust: dict, conditions: tuple[Condition, ...]) -> dict[str, dict]:
-    """Issue 13's targets on the medians, each with the measured values beside it."""
+    """The reproduction's targets on the medians, each with the measured values beside it."""
     def best(cond: str) -> tuple[str | None, dict]:
         cands = {k: v for k, v in robust.get(cond, {}).items() if k in COMPENSATED}
         if not cands:
@@ -347,6 +347,37 @@ def targets(robust: dict, conditions: tuple[Condition, ...]) -> dict[str, dict]:
         out["lane_keeping_no_harm_2pct"] = {
             "reached": all(v <= 2.0 for w in changes.values() for v in w.values()),
             "median_rms_change_pct": changes}
+    return out
+
+
+def dynamics_targets(robust: dict, conditions: tuple[Condition, ...], stack: str = "mpc+elm-dynamics") -> dict[str, dict]:
+    """The learned-dynamics stack's targets on the medians and 10th percentiles: no harm on every
+    condition (p10 >= -2 %), gap closed >= 0.6 on the band and vehicle conditions (None where the
+    ceiling does not beat ``mpc``), the half DLC's RMS and max >= +40 %, the paper DLC's RMS >= +25 %
+    with no unstable run."""
+    names = [c.name for c in conditions if stack in robust.get(c.name, {})]
+    if not names:
+        return {}
+    out: dict[str, dict] = {}
+    p10 = {n: robust[n][stack]["rms_reduction_p10_pct"] for n in names}
+    out["no_harm_p10_minus_2pct"] = {"reached": all(v >= -2.0 for v in p10.values()), "rms_p10_pct": p10}
+    wide = [c.name for c in conditions if c.group in ("band", "vehicle") and c.name in names]
+    gaps = {n: gap_closed(robust, n, stack) for n in wide}
+    ceiling = {n: robust[n]["mpc"]["rms_median_m"] - robust[n][CEILING]["rms_median_m"]
+               for n in wide if CEILING in robust[n]}
+    out["gap_closed_0.6_band_and_vehicle"] = {
+        "reached": bool(gaps) and all(g is not None and g >= 0.6 for g in gaps.values()),
+        "gap_closed": gaps, "ceiling_gain_over_mpc_m": ceiling}
+    if "half_dlc_75kmh" in names:
+        h = robust["half_dlc_75kmh"][stack]
+        out["half_dlc_rms_and_max_40pct"] = {
+            "reached": bool(h["rms_reduction_median_pct"] >= 40 and h["max_reduction_median_pct"] >= 40),
+            "rms_median_pct": h["rms_reduction_median_pct"], "max_median_pct": h["max_reduction_median_pct"]}
+    if "paper_dlc_75kmh" in names:
+        p = robust["paper_dlc_75kmh"][stack]
+        out["paper_dlc_rms_25pct_no_unstable"] = {
+            "reached": bool(p["rms_reduction_median_pct"] >= 25 and p["unstable_runs"] == 0),
+            "rms_median_pct": p["rms_reduction_median_pct"], "unstable_runs": p["unstable_runs"]}
     return out
 
 
