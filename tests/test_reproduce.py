@@ -209,3 +209,25 @@ def test_readme_headline_cells_hold_on_a_rerun():
     for c in cells:
         tol = RMS_TOL_M if c.controller == "mpc" else REDUCTION_TOL_PP
         assert abs(got[(c.condition, c.controller)] - c.median) <= tol, (c, got[(c.condition, c.controller)])
+
+
+def test_another_vehicle_takes_mpcs_settings_when_no_setting_of_the_stack_is_harmless(monkeypatch):
+    """On another car the stack's settings are tuned on that car's training runs; where none leaves
+    every run no worse than `mpc`, the stack runs at `mpc`'s (then gain 0 is `mpc` itself), and
+    its gain is selected at the settings it will run with."""
+    from predcomp.experiments import dynamics
+    from predcomp.experiments.reproduce import _vehicle_dynamics
+
+    row = {"family": dynamics.STACK, "horizon_steps": 35, "control_horizon_steps": 35, "unstable_runs": 0,
+           "gmean_rms_lat_err_m": 0.001, "mean_rms_lat_err_m": 0.001, "max_rms_lat_err_m": 0.002}
+    table = pd.DataFrame([{**row, "r_steer_rate": 200.0, "worse_runs": 1}, {**row, "r_steer_rate": 400.0, "worse_runs": 3}])
+    selected_at = []
+    monkeypatch.setattr(dynamics, "train", lambda training, seed, progress, family: ("model", None))
+    monkeypatch.setattr(dynamics, "tune_family", lambda training, model, workers, progress: table)
+    monkeypatch.setattr(dynamics, "select_gain",
+                        lambda training, model, progress, family: (selected_at.append(family) or "selected", None))
+    assert _vehicle_dynamics([], 0, lambda line: None, {"r_steer_rate": 400.0}, 1) == ("selected", {})
+    table.loc[1, "worse_runs"] = 0
+    assert _vehicle_dynamics([], 0, lambda line: None, {"r_steer_rate": 400.0}, 1)[1] == \
+        {"r_steer_rate": 400.0, "horizon_steps": 35, "control_horizon_steps": 35}
+    assert selected_at == [{}, {"r_steer_rate": 400.0, "horizon_steps": 35, "control_horizon_steps": 35}]

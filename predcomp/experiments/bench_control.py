@@ -284,8 +284,8 @@ def dynamics_step(repeats: int = 3, speed_mps: float = 75.0 / 3.6) -> dict[str, 
     """The controller step of ``mpc+elm-dynamics`` (and of ``mpc-true``) on the paper's DLC, ms.
 
     The residual is fitted here on dithered runs (``mpc+prbs``) of the half and the full DLC
-    (one hidden size and C: the cost, not the accuracy, is measured); the MPC at the tuned
-    weights (r 800, N 35) with the paper's mismatch. Per stack: p50 / p99 / p99.9 / max of
+    (one hidden size and C: the cost, not the accuracy, is measured); the MPC at the shipped
+    settings of the stack's family (``settings/tuned.toml``) with the paper's mismatch. Per stack: p50 / p99 / p99.9 / max of
     the whole stack's step (model rollout and linearisation, condensing, QP, trust), the
     first 5 steps of each run skipped.
     """

@@ -176,11 +176,12 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
             return sc
         return dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, **compensation))
 
-    def for_controller(sc: Scenario, ctrl: str) -> Scenario:
+    def for_controller(sc: Scenario, ctrl: str, family: dict | None = None) -> Scenario:
         # every MPC at the tuned `mpc`'s weights and horizons, `mpc-ideal` included (a ceiling
         # tuned on its own bounds nothing; its own tuning stays in the tuning table), but the
-        # learned-dynamics stack and its ceiling `mpc-true` at the stack's own
-        family = chosen.get(ctrl.removesuffix("+prbs"))
+        # learned-dynamics stack and its ceiling `mpc-true` at the stack's own (``family``:
+        # another vehicle's)
+        family = chosen.get(ctrl.removesuffix("+prbs")) if family is None else family
         return tuning.with_mpc(sc, family) if ctrl in (dynamics.STACK, tuning.CEILING) and family else sc
 
     # the chain chooses (or reads from ``s.settings_file``) its own settings and applies them
@@ -367,9 +368,11 @@ def reproduce(out_dir: Path, settings: ReproduceSettings | None = None, progress
               if base is not None and s.regime_grid else pd.DataFrame())
     result["dynamics"] = {"gain": dyn_model.gain, "hidden_nodes": dyn_model.n_hidden, "c": dyn_model.c,
                           **dyn_model.meta}
-    robust_rows, conditions = _robust(s, training, {"paper": train_df, "residual": residual_table,
-                                                    "dynamics": dyn_model}, say, with_spec, for_controller,
-                                    chosen[dynamics.STACK])
+    robust_rows, conditions, by_vehicle = _robust(s, training, {"paper": train_df, "residual": residual_table,
+                                                                "dynamics": dyn_model}, say, with_spec,
+                                                  for_controller, chosen[dynamics.STACK])
+    if by_vehicle:
+        result["dynamics_by_vehicle"] = by_vehicle
     result["mpc_settings"] = {family: {k: getattr(tuning.with_mpc(next(iter(tests.values())), v).mpc, k)
                                        for k in tuning.GRID} for family, v in chosen.items()} if tests else {}
     if not robust_rows.empty:
@@ -437,26 +440,31 @@ def _compensation_line(compensation: dict | None) -> str:
 
 
 def _robust(s: ReproduceSettings, training: list[Scenario], default_tables: dict,
-            say, with_spec, for_controller, family: dict | None = None) -> tuple[pd.DataFrame, tuple]:
+            say, with_spec, for_controller, family: dict | None = None) -> tuple[pd.DataFrame, tuple, dict]:
     """The perturbed runs of every robust condition; other vehicles get their own training
     tables (the MPC alone, then the residual stack's DAgger and the learned-dynamics stack's
-    residual at its MPC settings ``family`` on that vehicle)."""
+    residual, with its own MPC settings and gain, `_vehicle_dynamics`). Returns the rows, the
+    conditions and per other vehicle the stack's MPC settings and gain."""
     from predcomp.vehicle.vehicles import DEFAULT_PRESET
 
     conditions = robust.default_conditions() if s.robust_conditions is None else tuple(s.robust_conditions)
     if not conditions:
-        return pd.DataFrame(), conditions
+        return pd.DataFrame(), conditions, {}
     tables = {DEFAULT_PRESET: default_tables}
+    families: dict[str, dict] = {}
     for name in sorted({c.vehicle for c in conditions if c.vehicle and c.vehicle != DEFAULT_PRESET}):
         say(f"collect: {len(training)} training scenarios with mpc on {name}")
         on_vehicle = [robust.on_vehicle(sc, name) for sc in training]
         paper, _ = collect(on_vehicle)
         aggregated, _, _ = residual.dagger(on_vehicle, paper, s.train, progress=say)
-        tables[name] = {"paper": paper, "residual": aggregated,
-                        "dynamics": _dynamics(on_vehicle, s.train.seed, say, family)}
+        model, families[name] = _vehicle_dynamics(on_vehicle, s.train.seed, say, family, s.workers)
+        tables[name] = {"paper": paper, "residual": aggregated, "dynamics": model}
     runs = robust.perturbations(s.robust_runs, s.train.seed)
-    return robust.run_conditions(conditions, tables, s.train, runs, s.workers, say,
-                                 adjust=lambda sc, ctrl: for_controller(with_spec(sc), ctrl)), conditions
+    rows = robust.run_conditions(conditions, tables, s.train, runs, s.workers, say,
+                                 adjust=lambda sc, ctrl: for_controller(with_spec(sc), ctrl,
+                                                                        families.get(sc.ego.vehicle)))
+    by_vehicle = {n: {"mpc_settings": families[n], "gain": tables[n]["dynamics"].gain} for n in families}
+    return rows, conditions, by_vehicle
 
 
 def _dynamics(training: list[Scenario], seed: int, say, family: dict | None):
@@ -465,6 +473,19 @@ def _dynamics(training: list[Scenario], seed: int, say, family: dict | None):
     zero among the candidates)."""
     model, _ = dynamics.train(training, seed, progress=say, family=family)
     return dynamics.select_gain(training, model, progress=say, family=family)[0]
+
+
+def _vehicle_dynamics(training: list[Scenario], seed: int, say, family: dict | None, workers: int):
+    """On another vehicle's training runs: the residual (its DAgger at the default vehicle's
+    stack settings ``family``), then the stack's own MPC settings tuned there as `predcomp tune`
+    tunes them on the default vehicle (`mpc`'s when no setting leaves every run at least as
+    good as `mpc`; then gain 0 is `mpc` itself), then its gain at those settings. Another car
+    needs other settings: the default sedan's may leave no harmless gain, and gain 0 at them
+    is not `mpc`. Returns the model and the settings ({}: `mpc`'s)."""
+    model, _ = dynamics.train(training, seed, progress=say, family=family)
+    own = tuning.choose_mpc(dynamics.tune_family(training, model, workers, progress=say))[dynamics.STACK]
+    say(f"dynamics: on this vehicle the stack takes {', '.join(f'{k} = {v:g}' for k, v in own.items()) or 'mpc settings'}")
+    return dynamics.select_gain(training, model, progress=say, family=own)[0], own
 
 
 def _with_kp_multiple(sc: Scenario, multiple: float) -> Scenario:
