@@ -4,8 +4,7 @@ cells and a rerun of them with the settings the table states.
 The headline cells are chosen by rule from the table itself, so that they follow it when it
 is regenerated: on each test condition and on the first band and the first lane-keeping
 condition, the `mpc` RMS and the learned stack with the largest median RMS reduction (the
-ceilings `mpc-ideal`, `mpc-true` and the true-error oracles are not learned stacks, and a
-column in `STALE` is left out).
+ceilings `mpc-ideal`, `mpc-true` and the true-error oracles are not learned stacks).
 
     python tests/readme_table.py        # rerun the headline cells, print them as JSON
 """
@@ -23,10 +22,6 @@ from predcomp.experiments import robust
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 NOT_LEARNED = ("mpc-ideal", "mpc-true", "mpc+oracle", "mpc+oracle-model")
-#: Columns the code has changed since the table was measured (the README says how): not
-#: headline cells until `predcomp reproduce` regenerates the table. `mpc+elm-residual`: its
-#: DAgger rows now share their run's fold in its model selection.
-STALE = ("mpc+elm-residual",)
 
 
 def robust_rows() -> tuple[str, dict[str, list[str]]]:
@@ -81,7 +76,7 @@ def headline_cells() -> list[Cell]:
     cols = [c.strip() for c in header.strip("|").split("|")]
     stacks = {i: re.search(r"`([^`]+)` RMS reduction", c).group(1) for i, c in enumerate(cols)
               if "RMS reduction" in c}
-    learned = {i: name for i, name in stacks.items() if name not in NOT_LEARNED + STALE}
+    learned = {i: name for i, name in stacks.items() if name not in NOT_LEARNED}
     mpc_col = next(i for i, c in enumerate(cols) if "`mpc` RMS" in c)
     groups = {c.name: c.group for c in robust.default_conditions()}
     chosen = [name for name in rows if groups.get(name) == "test"]

@@ -19,6 +19,7 @@ from predcomp.errors import UsageError
 from predcomp.learning.dynamics import INPUTS, MIRROR, fit_dynamics_residual, source_run
 from predcomp.learning.elm import hidden_output
 from predcomp.vehicle.bicycle import ModelMismatch, apply_mismatch
+from predcomp.vehicle.state import VehicleState
 from predcomp.vehicle.vehicles import bicycle_params, preset
 
 CFG = MpcConfig(horizon_steps=35, r_steer_rate=800.0)
@@ -189,3 +190,43 @@ def _fake():
 def test_the_learned_stack_needs_its_model():
     with pytest.raises(UsageError, match="elm-dynamics"):
         make_controller("mpc+elm-dynamics", bicycle_params(SEDAN), ModelMismatch(), CFG)
+
+
+def _straight_ref(n: int, ey: float):
+    from predcomp.road.course import HorizonReference
+
+    x = np.arange(n) * 1.0
+    return HorizonReference(x, np.zeros(n), np.zeros(n), np.full(n, 0.002), lateral_error_m=ey, heading_error_rad=0.01)
+
+
+@pytest.mark.parametrize("trust", [0.0, 0.3, 1.0])
+def test_the_learned_stack_blends_towards_its_baseline_as_its_trust_fades(fitted, monkeypatch, trust):
+    """At trust 0 the command is the baseline MPC's (the settings its gain was checked against),
+    at trust 1 the learned stack's, in between their mix."""
+    from predcomp.control.controllers import BASELINE_KEY, TrustBlendStack
+
+    base = {"r_steer_rate": 800.0, "horizon_steps": 35, "control_horizon_steps": 10}
+    cfg = dataclasses.replace(CFG, r_steer_rate=400.0, control_horizon_steps=35)
+    model = dataclasses.replace(fitted[0], meta={**fitted[0].meta, BASELINE_KEY: base})
+    monkeypatch.setattr(LearnedLateral, "trust", property(lambda self: trust))
+    state = VehicleState(0.0, 0.0, 0.0, 20.0, 0.1, 0.05, 0.01)
+    ref = _straight_ref(cfg.horizon_steps + 1, 0.02)  # small: no step at the rate limit
+    mismatch = ModelMismatch(cg_shift_m=0.25, cornering_stiffness_scale=1.3)
+    stack = make_controller("mpc+elm-dynamics", bicycle_params(SEDAN), mismatch, cfg,
+                            estimators={"elm-dynamics": model})
+    assert isinstance(stack, TrustBlendStack)
+    alone = make_controller("mpc+elm-dynamics", bicycle_params(SEDAN), mismatch, cfg,
+                            estimators={"elm-dynamics": fitted[0]})  # no baseline named: the stack alone
+    baseline = make_controller("mpc", bicycle_params(SEDAN), mismatch, dataclasses.replace(CFG, **base))
+    u_alone, u_base = alone.step(state, ref).steer_cmd_rad, baseline.step(state, ref).steer_cmd_rad
+    assert abs(u_alone - u_base) > 1e-4  # the two differ, so the mix is seen
+    assert stack.step(state, ref).steer_cmd_rad == pytest.approx(trust * u_alone + (1 - trust) * u_base, abs=1e-12)
+
+
+def test_a_malformed_baseline_in_the_model_is_a_usage_error(fitted):
+    from predcomp.control.controllers import BASELINE_KEY
+
+    model = dataclasses.replace(fitted[0], meta={BASELINE_KEY: {"r_steer_rate": -1.0}})
+    with pytest.raises(UsageError, match="baseline_mpc"):
+        make_controller("mpc+elm-dynamics", bicycle_params(SEDAN), ModelMismatch(), CFG,
+                        estimators={"elm-dynamics": model})

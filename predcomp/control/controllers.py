@@ -319,6 +319,39 @@ class LtvStack:
         )
 
 
+class TrustBlendStack:
+    """The learned-dynamics stack with the MPC its gain was checked against beside it.
+
+    Command ``τ·u_learned + (1 - τ)·u_baseline``, τ the residual's online trust
+    (`predcomp.control.learned_dynamics.LearnedLateral.trust`, 0 where the learned term's
+    realised one-step errors are no smaller than the nominal model's). The trust alone fades
+    the term out but leaves the stack's own weights and control horizon, which without the
+    term can track worse than the baseline's; with the blend a residual that does not fit the
+    car falls back to the baseline itself. Each MPC keeps its own output as its input memory;
+    the status and prediction reported are those of the one with the larger share.
+    """
+
+    def __init__(self, name: str, learned: LtvStack, baseline: MpcStack):
+        self.name = name
+        self.learned = learned
+        self.baseline = baseline
+        self.mpc = learned.mpc
+        self.trust = 1.0
+
+    def plan_paths(self) -> dict[str, np.ndarray]:
+        return self.learned.plan_paths() if hasattr(self.learned, "plan_paths") else {}
+
+    def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
+        a = self.learned.step(state, ref)
+        b = self.baseline.step(state, ref)
+        tau = 0.0 if a.failed else 1.0 if b.failed else min(1.0, max(0.0, self.mpc.lateral.trust))
+        self.trust = tau
+        u = tau * a.steer_cmd_rad + (1.0 - tau) * b.steer_cmd_rad
+        main = a if tau >= 0.5 else b
+        return dataclasses.replace(main, steer_cmd_rad=u, steer_mpc_rad=u, steer_comp_rad=0.0,
+                                   failed=a.failed and b.failed, controller_s=a.controller_s + b.controller_s)
+
+
 class DitherStack:
     """A stack with a pseudo-random binary steering dither on its command, for data collection.
 
@@ -528,6 +561,26 @@ class CompensatedStack:
         return error_components(nxt, model_one_step(self.mpc, state, ref, u, self.error_reference), ref)
 
 
+#: The dynamics model's ``meta`` key for the MPC settings its gain was checked against
+#: (`predcomp.experiments.dynamics.select_gain`): the learned stack's baseline (`TrustBlendStack`).
+BASELINE_KEY = "baseline_mpc"
+BASELINE_FIELDS = ("r_steer_rate", "horizon_steps", "control_horizon_steps")
+
+
+def baseline_config(config: MpcConfig, baseline: Mapping | None) -> MpcConfig | None:
+    """``config`` with a model's baseline MPC settings (None: the model names none)."""
+    if not baseline:
+        return None
+    if not isinstance(baseline, Mapping) or set(baseline) - set(BASELINE_FIELDS) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in baseline.values()):
+        raise UsageError(f"the dynamics model's {BASELINE_KEY} must map {', '.join(BASELINE_FIELDS)} to positive "
+                         f"numbers, got {baseline!r}; refit it (`predcomp reproduce`)")
+    take = {k: (int(v) if k.endswith("_steps") else float(v)) for k, v in baseline.items()}
+    take["control_horizon_steps"] = min(take.get("control_horizon_steps", config.control_horizon_steps),
+                                        take.get("horizon_steps", config.horizon_steps))
+    return dataclasses.replace(config, **take)
+
+
 def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatch,
                     config: MpcConfig, *, estimators: Mapping[str, EstimatorModel] | None = None,
                     compensator: CompensatorSpec | None = None, error_reference: str = "model",
@@ -604,8 +657,13 @@ def make_controller(name: str, true_model: BicycleParams, mismatch: ModelMismatc
             raise UsageError(f"controller '{name}' needs a fitted {DYNAMICS_KIND} model: give "
                              f"--model FILE or [estimator] model_file (`predcomp reproduce` writes "
                              f"{DYNAMICS_KIND}.npz); models given: {have}")
-        return LtvStack(name, LtvMpc(apply_mismatch(true_model, mismatch), config,
-                                     LearnedLateral(model, config.dt_s)), error_reference)
+        learned = LtvStack(name, LtvMpc(apply_mismatch(true_model, mismatch), config,
+                                        LearnedLateral(model, config.dt_s)), error_reference)
+        baseline = baseline_config(config, model.meta.get(BASELINE_KEY))
+        if baseline is None:
+            return learned
+        return TrustBlendStack(name, learned, MpcStack("mpc", apply_mismatch(true_model, mismatch), baseline,
+                                                       error_reference))
     if name == "mpc-true":
         from predcomp.control.ltv_mpc import LtvMpc, TrueLateral
 

@@ -9,7 +9,9 @@ ceiling. g is the model's selected gain; ``w_k = trust · min(1, leverage_ref / 
 the ridge posterior's leverage ``hᵀ(HᵀH + I/C)⁻¹h`` shrinks it where the data were thin,
 and the online trust ``clip(1 - EWMA|e1|² / EWMA|e0|², 0, 1)`` (e0 = x_next - F_d, e1 =
 e0 - r, realised one-step errors of the lateral rows, normalised by the residual's scale)
-fades it where it has not been helping lately. This module also computes the training
+fades it where it has not been helping lately (and, where the model names the MPC its gain
+was checked against, blends the command towards that MPC's:
+`predcomp.control.controllers.TrustBlendStack`). This module also computes the training
 targets ``x_next - F_d(x, u)`` from a trace (`residual_targets`).
 """
 

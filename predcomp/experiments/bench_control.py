@@ -291,7 +291,7 @@ def dynamics_step(repeats: int = 3, speed_mps: float = 75.0 / 3.6) -> dict[str, 
     """
     import pandas as pd
 
-    from predcomp.control.controllers import DYNAMICS_KIND, make_controller
+    from predcomp.control.controllers import BASELINE_KEY, DYNAMICS_KIND, make_controller
     from predcomp.control.learned_dynamics import residual_targets
     from predcomp.control.mpc import MpcConfig
     from predcomp.control.settings import DEFAULT_SETTINGS_FILE, load_settings
@@ -316,6 +316,8 @@ def dynamics_step(repeats: int = 3, speed_mps: float = 75.0 / 3.6) -> dict[str, 
     t = residual_targets(pd.concat(tables, ignore_index=True), apply_mismatch(params, mismatch), cfg)
     model = fit_dynamics_residual(t[list(INPUTS)].to_numpy(float), t[list(TARGETS)].to_numpy(float),
                                   t["run"].to_numpy(), hidden_grid=(80,), c_grid=(10.0,))
+    # as deployed: blended with `mpc` at its shipped settings (`TrustBlendStack`), both QPs every step
+    model = dataclasses.replace(model, meta={**model.meta, BASELINE_KEY: shipped.family("mpc")})
     out: dict[str, Any] = {"hidden_nodes": model.n_hidden, "horizon_steps": cfg.horizon_steps,
                            "control_horizon_steps": cfg.control_horizon_steps, "r_steer_rate": cfg.r_steer_rate}
     for name, est in (("mpc+elm-dynamics", {DYNAMICS_KIND: model}), ("mpc-true", None)):

@@ -22,7 +22,9 @@ on training scenarios only:
 - the gain (`select_gain`): `GAINS`, zero among them, each run on every training scenario
   without dither at the stack's settings, paired with ``mpc`` at its own; the smallest
   geometric mean of the RMS ratio among the gains with no training run worse than ``mpc``
-  (by more than `HARM_TOL`; zero when none qualifies).
+  (by more than `HARM_TOL`; zero when none qualifies). The model names that ``mpc``'s
+  settings as its baseline (`with_baseline`): the stack blends its command towards it as
+  its online trust fades, in the selection's runs as in every later one.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ from collections.abc import Callable
 import numpy as np
 import pandas as pd
 
-from predcomp.control.controllers import DYNAMICS_KIND
+from predcomp.control.controllers import BASELINE_FIELDS, BASELINE_KEY, DYNAMICS_KIND
+from predcomp.control.settings import resolve as resolve_settings
 from predcomp.control.learned_dynamics import residual_targets
 from predcomp.learning.dynamics import INPUTS, TARGETS, DynamicsResidual, fit_dynamics_residual
 from predcomp.experiments.runs import with_mpc
@@ -96,6 +99,14 @@ def train(training: list[Scenario], seed: int = 0, iterations: int = DAGGER_ITER
     return model, rows
 
 
+def with_baseline(model: DynamicsResidual, scenario: Scenario) -> DynamicsResidual:
+    """``model`` naming as its baseline the MPC that ``scenario`` runs as ``mpc`` (its settings
+    file's, else its own): the stack blends its command towards that MPC's as its trust fades
+    (`predcomp.control.controllers.TrustBlendStack`), and its runs are compared with it."""
+    mpc = resolve_settings(scenario.settings, "mpc", scenario.mpc, scenario.compensator, scenario.explicit)[0]
+    return dataclasses.replace(model, meta={**model.meta, BASELINE_KEY: {k: getattr(mpc, k) for k in BASELINE_FIELDS}})
+
+
 def worse_than(rms_m: pd.Series, reference_m: pd.Series) -> pd.Series:
     """Runs worse than the reference by more than `HARM_TOL` of its RMS error (and `HARM_FLOOR_M`)."""
     return rms_m - reference_m > np.maximum(HARM_TOL * reference_m, HARM_FLOOR_M)
@@ -121,7 +132,7 @@ def tune_family(training: list[Scenario], model: DynamicsResidual, workers: int 
                                                        training[0].mpc.control_horizon_steps), horizon)
         if combo not in combos:
             combos.append(combo)
-    est = {DYNAMICS_KIND: dataclasses.replace(model, gain=1.0)}
+    est = {DYNAMICS_KIND: dataclasses.replace(with_baseline(model, training[0]), gain=1.0)}
     tasks = [("mpc", j, "mpc", sc, None) for j, sc in enumerate(training)]
     tasks += [(str(i), j, STACK, with_mpc(sc, combo), est) for i, combo in enumerate(combos)
               for j, sc in enumerate(training)]
@@ -153,6 +164,7 @@ def select_gain(training: list[Scenario], model: DynamicsResidual, gains: tuple[
     if 0.0 not in gains:
         raise ValueError("the gain candidates must include 0")
     base = {sc.name: run_metrics(sc, "mpc", {})["rms_lat_err_m"] for sc in training}
+    model = with_baseline(model, training[0])
     rows = []
     for g in gains:
         est = {DYNAMICS_KIND: dataclasses.replace(model, gain=float(g))}
