@@ -555,7 +555,7 @@ CONTROLLER_NAMES = ("mpc", "mpc-ideal", "pure-pursuit", "stanley", "mpc+elm", "m
                     "mpc-true", "mpc+elm-dynamics", "mpc+prbs", "mpc+elm-dynamics+prbs")
 DEFAULT_CONTEXT_NAMES = ("free", "light", "dense", "lead_brake", "cut_in", "overtake", "evasive", "merge")
 FEATURE_SET_NAMES = ("paper", "invariant")
-EVALUATED_STACKS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-residual", "pure-pursuit", "stanley")
+EVALUATED_STACKS = ("mpc", "mpc-ideal", "mpc+elm", "mpc+elm-dynamics", "mpc-true", "pure-pursuit", "stanley")
 SETTINGS_HELP = ("controller settings file (`predcomp tune` writes one; 'none': the built-in defaults; "
                  "default: the scenario's settings key, else the shipped settings/tuned.toml)")
 

@@ -343,7 +343,7 @@ class TrustBlendStack:
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
         a = self.learned.step(state, ref)
-        b = self.baseline.step(state, ref)
+        b = self.baseline.step(state, ref.first(self.baseline.mpc.config.horizon_steps + 1))
         tau = 0.0 if a.failed else 1.0 if b.failed else min(1.0, max(0.0, self.mpc.lateral.trust))
         self.trust = tau
         u = tau * a.steer_cmd_rad + (1.0 - tau) * b.steer_cmd_rad
@@ -576,6 +576,8 @@ def baseline_config(config: MpcConfig, baseline: Mapping | None) -> MpcConfig | 
         raise UsageError(f"the dynamics model's {BASELINE_KEY} must map {', '.join(BASELINE_FIELDS)} to positive "
                          f"numbers, got {baseline!r}; refit it (`predcomp reproduce`)")
     take = {k: (int(v) if k.endswith("_steps") else float(v)) for k, v in baseline.items()}
+    # the stack's reference covers its own horizon: a longer baseline horizon is cut to it
+    take["horizon_steps"] = min(take.get("horizon_steps", config.horizon_steps), config.horizon_steps)
     take["control_horizon_steps"] = min(take.get("control_horizon_steps", config.control_horizon_steps),
                                         take.get("horizon_steps", config.horizon_steps))
     return dataclasses.replace(config, **take)

@@ -72,6 +72,13 @@ class HorizonReference:
     def size(self) -> int:
         return int(self.x_m.size)
 
+    def first(self, n: int) -> HorizonReference:
+        """The first ``n`` stations (an MPC with a shorter horizon on the same period)."""
+        if n == self.size:
+            return self
+        return HorizonReference(self.x_m[:n], self.y_m[:n], self.heading_rad[:n], self.curvature_1pm[:n],
+                                self.lateral_error_m, self.heading_error_rad)
+
 
 @dataclass(frozen=True)
 class Course:
