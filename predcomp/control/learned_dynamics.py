@@ -96,13 +96,10 @@ def _elm_raw(W, bias, beta, in_mean, in_scale, out_mean, out_scale, cov, x, res,
         res[o] = out_mean[o] + out_scale[o] * res[o]
         for i in range(nin):
             jac[o, i] *= out_scale[o] / in_scale[i]
-    lev = 0.0  # hᵀ cov h = |Uh|² with cov = UᵀU, U upper triangular (``cov`` holds U): half the products
-    for j in range(cov.shape[0]):
-        acc = 0.0
-        for k in range(j, nh):
-            acc += cov[j, k] * h[k]
-        lev += acc * acc
-    return lev
+    if cov.shape[0] == 0:
+        return 0.0
+    v = np.dot(cov, h)  # hᵀ cov h = |Uh|² with cov = UᵀU (``cov`` holds U): one BLAS gemv, the plan's largest cost
+    return float(np.dot(v, v))
 
 
 @numba.njit(cache=True)
