@@ -336,16 +336,11 @@ class TrustBlendStack:
         self.learned = learned
         self.baseline = baseline
         self.mpc = learned.mpc
-        self.trust = 1.0
-
-    def plan_paths(self) -> dict[str, np.ndarray]:
-        return self.learned.plan_paths() if hasattr(self.learned, "plan_paths") else {}
 
     def step(self, state: VehicleState, ref: HorizonReference) -> ControlOutput:
         a = self.learned.step(state, ref)
         b = self.baseline.step(state, ref.first(self.baseline.mpc.config.horizon_steps + 1))
         tau = 0.0 if a.failed else 1.0 if b.failed else min(1.0, max(0.0, self.mpc.lateral.trust))
-        self.trust = tau
         u = tau * a.steer_cmd_rad + (1.0 - tau) * b.steer_cmd_rad
         main = a if tau >= 0.5 else b
         return dataclasses.replace(main, steer_cmd_rad=u, steer_mpc_rad=u, steer_comp_rad=0.0,

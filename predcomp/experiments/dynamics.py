@@ -30,7 +30,6 @@ on training scenarios only:
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -42,7 +41,7 @@ from predcomp.control.controllers import BASELINE_FIELDS, BASELINE_KEY, DYNAMICS
 from predcomp.control.settings import resolve as resolve_settings
 from predcomp.control.learned_dynamics import residual_targets
 from predcomp.learning.dynamics import INPUTS, TARGETS, DynamicsResidual, fit_dynamics_residual
-from predcomp.experiments.runs import with_mpc
+from predcomp.experiments.runs import setting_grid, with_mpc
 from predcomp.scenario import Scenario
 from predcomp.vehicle.bicycle import apply_mismatch
 from predcomp.vehicle.vehicles import bicycle_params
@@ -122,16 +121,8 @@ def tune_family(training: list[Scenario], model: DynamicsResidual, workers: int 
     from predcomp.experiments.robust import map_tasks, run_task
 
     say = progress or (lambda line: None)
-    g = grid or FAMILY_GRID
-    keys = list(g)
-    horizon = int(training[0].mpc.horizon_steps)
-    combos = []
-    for values in itertools.product(*(g[k] for k in keys)):  # as `with_mpc` runs them
-        combo = {"horizon_steps": horizon, **dict(zip(keys, values))}
-        combo["control_horizon_steps"] = min(combo.get("control_horizon_steps",
-                                                       training[0].mpc.control_horizon_steps), horizon)
-        if combo not in combos:
-            combos.append(combo)
+    combos = setting_grid(grid or FAMILY_GRID, {"horizon_steps": int(training[0].mpc.horizon_steps)},
+                          {"control_horizon_steps": training[0].mpc.control_horizon_steps})
     est = {DYNAMICS_KIND: dataclasses.replace(with_baseline(model, training[0]), gain=1.0)}
     tasks = [("mpc", j, "mpc", sc, None) for j, sc in enumerate(training)]
     tasks += [(str(i), j, STACK, with_mpc(sc, combo), est) for i, combo in enumerate(combos)

@@ -10,6 +10,7 @@ steering and lateral acceleration, stability). `reproduce`, `regime`, `robust` a
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import math
 
@@ -38,6 +39,22 @@ def with_mpc(sc: Scenario, overrides: dict) -> Scenario:
     if cfg.control_horizon_steps > cfg.horizon_steps:
         cfg = dataclasses.replace(cfg, control_horizon_steps=cfg.horizon_steps)
     return dataclasses.replace(sc, mpc=cfg)
+
+
+def setting_grid(grid: dict[str, tuple], fixed: dict | None = None, defaults: dict | None = None) -> list[dict]:
+    """Every MPC setting of ``grid`` over ``fixed`` (keys it still lacks from ``defaults``), as
+    `with_mpc` runs it: a control horizon beyond the horizon is the horizon, so the settings
+    that run alike appear once, in the grid's order."""
+    combos: list[dict] = []
+    for values in itertools.product(*grid.values()):
+        combo = {**(fixed or {}), **dict(zip(grid, values))}
+        for k, v in (defaults or {}).items():
+            combo.setdefault(k, v)
+        if "control_horizon_steps" in combo and "horizon_steps" in combo:
+            combo["control_horizon_steps"] = min(combo["control_horizon_steps"], combo["horizon_steps"])
+        if combo not in combos:
+            combos.append(combo)
+    return combos
 
 
 def collect(scenarios: list[Scenario], controller: str = "mpc", seed: int | None = None,

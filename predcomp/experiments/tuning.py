@@ -21,14 +21,13 @@ lateral error.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 from collections.abc import Callable
 
 import numpy as np
 import pandas as pd
 
-from predcomp.experiments.runs import with_mpc
+from predcomp.experiments.runs import setting_grid, with_mpc
 from predcomp.scenario import Scenario
 
 #: The weights searched: steering-rate weight (1/rad^2 per step), horizon and control horizon
@@ -63,13 +62,7 @@ def tune(training: list[Scenario], workers: int = 2, grid: dict[str, tuple] | No
     say = progress or (lambda line: None)
     g = grid or GRID
     keys = list(g)
-    combos = []
-    for values in itertools.product(*(g[k] for k in keys)):
-        combo = dict(zip(keys, values))
-        if "control_horizon_steps" in combo and "horizon_steps" in combo:  # as `with_mpc` runs it
-            combo["control_horizon_steps"] = min(combo["control_horizon_steps"], combo["horizon_steps"])
-        if combo not in combos:
-            combos.append(combo)
+    combos = setting_grid(g)
     tasks = [(f"{family}|{i}", j, family, with_mpc(sc, combo), None)
              for family in FAMILIES for i, combo in enumerate(combos) for j, sc in enumerate(training)]
     tasks.sort(key=lambda t: -t[3].duration_s)
