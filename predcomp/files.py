@@ -1,4 +1,4 @@
-"""Writing result files atomically with the mode the user's umask gives.
+"""Writing result files atomically with the mode the user's umask gives, and reading a model archive.
 
 `atomic_file` writes to a temporary name in the target's folder and moves it into
 place with `os.replace` (atomic on POSIX), so a reader sees the old file or the new
@@ -52,3 +52,17 @@ def atomic_file(path: str | Path, mode: str = "w") -> Iterator[IO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def read_archive(path: Path) -> tuple[dict, dict]:
+    """A model file's JSON ``header`` and its other arrays (an ``.npz`` without pickles, as the
+    estimators' and the dynamics residual's files are). Raises what reading a foreign, empty
+    or truncated file raises (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile);
+    the loaders turn those into their own messages."""
+    import json
+
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    return json.loads(str(arrays.pop("header"))), arrays

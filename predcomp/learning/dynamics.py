@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import re
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -281,8 +282,8 @@ def save_dynamics(path: str | Path, model: DynamicsResidual) -> Path:
 
 
 def load_dynamics(path: str | Path) -> DynamicsResidual:
-    """Read a residual written by `save_dynamics`: `predcomp.learning.estimators.load_model`,
-    which reads every model file, refusing any other kind.
+    """Read a residual written by `save_dynamics` (`predcomp.learning.estimators.load_model`
+    reads it too, beside the error estimators' files).
 
     Raises
     ------
@@ -290,16 +291,19 @@ def load_dynamics(path: str | Path) -> DynamicsResidual:
         Missing / empty / truncated file, not a dynamics model file (an error estimator's
         included), unknown version, other inputs or targets, or arrays of the wrong shape.
     """
-    from predcomp.learning.estimators import MODEL_FORMAT, load_model  # it imports this module
+    from predcomp.files import read_archive
 
     path = Path(path)
     if not path.is_file():
         raise UsageError(f"dynamics model file not found: {path} (`predcomp reproduce` writes {KIND}.npz)")
-    model = load_model(path)
-    if not isinstance(model, DynamicsResidual):
-        raise UsageError(f"{path}: not a predcomp dynamics model file (format {MODEL_FORMAT!r}, "
-                         f"a {model.kind} error estimator)")
-    return model
+    try:
+        header, arrays = read_archive(path)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:  # empty, truncated, foreign
+        raise UsageError(f"{path}: not a predcomp dynamics model file ({type(exc).__name__}: {exc})") from None
+    fmt = header.get("format") if isinstance(header, dict) else None
+    if fmt != DYNAMICS_FORMAT:
+        raise UsageError(f"{path}: not a predcomp dynamics model file (format {fmt!r})")
+    return dynamics_from(path, header, arrays)
 
 
 def dynamics_from(path: Path, header: dict, arrays: dict) -> DynamicsResidual:

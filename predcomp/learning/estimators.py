@@ -287,13 +287,13 @@ def load_model(path: str | Path, feature_set: str | None = None) -> EstimatorMod
         Missing / unreadable file, not a predcomp model, unknown version, or a
         feature set that does not match.
     """
+    from predcomp.files import read_archive
+
     path = Path(path)
     if not path.is_file():
         raise UsageError(f"model file not found: {path} (train one with `predcomp train`)")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-        header = json.loads(str(arrays.pop("header")))
+        header, arrays = read_archive(path)
         if not isinstance(header, dict):
             raise ValueError("its header is not a JSON object")
         if header.get("format") == DYNAMICS_FORMAT:
